@@ -1,0 +1,27 @@
+"""`dorl config show|check`: list every configuration field, or validate a file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from dorl_runtime.cli.options import add_config_options, config_from_args
+from dorl_runtime.config import describe_fields
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("config", help="Show every configuration field, or check a file.")
+    p.add_argument("action", choices=["show", "check"], help="show: fields and defaults; check: validate.")
+    p.add_argument("--json", action="store_true", help="Print the resolved configuration as JSON.")
+    add_config_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.json or args.action == "check":
+        print(json.dumps(cfg.model_dump(mode="json"), indent=2))
+        return 0
+    for name, default, desc in describe_fields():
+        print(f"{name:28s} {default:>12s}  {desc}")
+    return 0

@@ -1,0 +1,1 @@
+"""The simulated world the drones sense: testbeds, grid, energy, plans, metrics and the env."""
