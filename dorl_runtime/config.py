@@ -60,13 +60,6 @@ class PlanConfig(_Section):
     reserve: float = Field(
         0.25, ge=0, lt=1, description="Battery fraction a plan must leave unused (never spent)."
     )
-    min_budget: float = Field(
-        0.3,
-        gt=0,
-        le=1,
-        description="Smallest per-plan energy budget, as a fraction of the usable battery; each "
-        "plan draws its budget uniformly from [min_budget, 1] of the usable battery.",
-    )
 
 
 class RewardConfig(_Section):

@@ -1,0 +1,224 @@
+"""Plan generation (§5.2, SPEC §2), vectorised over every plan of every drone at once.
+
+A plan of drone u in direction a: draw |J| distinct cells from the search range K(a), visit them
+in the order that makes the whole trip shortest (origin → J → the station nearest the last
+visited cell; exact, over all orders), then lay out a timeline in whole minutes:
+
+    leg 0 (flying) | hover-sense J_1 | leg 1 | hover-sense J_2 | ... | last leg home
+
+A leg of d metres takes ceil(d / v / 60) timeline minutes; the time in air that is not flying
+(waiting out a leg's last minute, sensing) is hovering. Each plan draws its own energy budget
+uniformly between the cheapest trip (each visited cell sensed one minute) and the most the
+drone may spend (S minutes in air, at most 1 − reserve of the battery); the sensing minutes
+are as many as the budget pays for, split evenly over J (the first cells get the remainder).
+The plan's cost is exactly E = (C_f·t_f + C_h·t_h)/B of that timeline.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from dorl_runtime.config import ScenarioConfig
+from dorl_runtime.env.energy import PowerModel
+from dorl_runtime.env.grid import N_ACTIONS, Grid
+from dorl_runtime.env.selection import CandidatePlans
+
+
+class PlanGenerationError(ValueError):
+    """The scenario allows no feasible plan (the map is too large for the battery or period)."""
+
+
+@dataclass(frozen=True)
+class PlanBook:
+    """Every plan of every drone for one period, in flat arrays.
+
+    Plan p = (u·9 + a)·L + l. Its ones (flat indices n·S + s of the N×S matrix) are
+    `ones[offsets[p]:offsets[p+1]]`: sparse, since a plan senses at most S cell-minutes.
+    """
+
+    drones: int
+    per_group: int
+    cells: int
+    slots: int
+    ones: np.ndarray  # int32, concatenated flat indices
+    offsets: np.ndarray  # int64, (P + 1,)
+    cost: np.ndarray  # float64, (P,), fraction of the battery
+    origin: np.ndarray  # int64, (P,), departure station
+    dest: np.ndarray  # int64, (P,), destination station
+    visits: np.ndarray  # int64, (P, |J|), visited cells in visiting order
+    sense_min: np.ndarray  # int64, (P, |J|), sensing minutes at each visited cell
+    flight_s: np.ndarray  # float64, (P,)
+    airtime_min: np.ndarray  # int64, (P,)
+
+    def index(self, drone: int, action: int, plan: int) -> int:
+        return (drone * N_ACTIONS + action) * self.per_group + plan
+
+    def plan_ones(self, p: int) -> np.ndarray:
+        return self.ones[self.offsets[p] : self.offsets[p + 1]]
+
+    def matrix(self, p: int) -> np.ndarray:
+        """The plan's dense N×S 0/1 matrix (for tests and figures)."""
+        m = np.zeros(self.cells * self.slots, dtype=np.int8)
+        m[self.plan_ones(p)] = 1
+        return m.reshape(self.cells, self.slots)
+
+    def candidates(self, drone: int, action: int) -> CandidatePlans:
+        lo = self.index(drone, action, 0)
+        hi = lo + self.per_group
+        cut = self.offsets[lo : hi + 1]
+        ones = tuple(np.split(self.ones[cut[0] : cut[-1]], cut[1:-1] - cut[0]))
+        return CandidatePlans(ones=ones, costs=self.cost[lo:hi], dim=self.cells * self.slots)
+
+    @cached_property
+    def total(self) -> int:
+        return len(self.cost)
+
+
+class PlanGenerator:
+    """Generates the nine direction groups of L plans for every drone; caches the geometry."""
+
+    def __init__(self, cfg: ScenarioConfig, grid: Grid | None = None) -> None:
+        self.cfg = cfg
+        self.grid = grid or Grid.from_config(cfg)
+        self.power = PowerModel.from_config(cfg.energy)
+        self.J = cfg.plans.visited_cells
+        self.L = cfg.plans.per_group
+        self.S = cfg.timeslots
+        # Padded search-range table: K[m, a, :size[m, a]] are the cells of K(a) from station m.
+        ranges = [[self.grid.search_range(m, a) for a in range(N_ACTIONS)] for m in range(cfg.stations)]
+        self.k_size = np.array([[len(r) for r in row] for row in ranges], dtype=np.int64)
+        width = int(self.k_size.max())
+        self.k_cells = np.zeros((cfg.stations, N_ACTIONS, width), dtype=np.int64)
+        for m, row in enumerate(ranges):
+            for a, r in enumerate(row):
+                self.k_cells[m, a, : len(r)] = r
+        self.perms = np.array(list(itertools.permutations(range(self.J))), dtype=np.int64)
+
+    def generate(self, stations: np.ndarray, rng: np.random.Generator) -> PlanBook:
+        """Plans for drones standing at `stations` (one station index per drone)."""
+        stations = np.asarray(stations, dtype=np.int64)
+        U, L, J = len(stations), self.L, self.J
+        P = U * N_ACTIONS * L
+        origin = np.repeat(stations, N_ACTIONS * L)
+        action = np.tile(np.repeat(np.arange(N_ACTIONS), L), U)
+        visits = np.empty((P, J), dtype=np.int64)
+        feasible = np.zeros(P, dtype=bool)
+        todo = np.arange(P)
+        for _attempt in range(64):  # redraw only infeasible plans; rare on sane maps
+            visits[todo] = self._draw_cells(origin[todo], action[todo], rng)
+            feasible[todo] = self._min_minutes(origin[todo], visits[todo]) <= self.S
+            todo = np.flatnonzero(~feasible)
+            if todo.size == 0:
+                break
+        else:
+            a_bad = int(action[todo[0]])
+            raise PlanGenerationError(
+                f"no feasible plan for direction {a_bad} from station {int(origin[todo[0]])}: "
+                f"visiting {J} cells does not fit in S={self.S} minutes with speed "
+                f"{self.power.speed_mps} m/s on a {self.grid.rows}×{self.grid.cols} grid of "
+                f"{self.grid.cell_m} m cells (use fewer visited cells, smaller cells or longer periods)"
+            )
+        return self._timeline(origin, visits, rng)
+
+    # -- steps -------------------------------------------------------------------------------
+
+    def _draw_cells(self, origin: np.ndarray, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """|J| distinct positions in each plan's K(a) (all of K when it is smaller than |J|)."""
+        n = self.k_size[origin, action]
+        picks = np.empty((len(origin), self.J), dtype=np.int64)
+        for k in range(self.J):
+            avail = np.maximum(n - k, 1)
+            x = np.floor(rng.random(len(origin)) * avail).astype(np.int64)
+            # Shift past the positions already taken, in increasing order: a uniform draw
+            # without replacement, vectorised across plans.
+            taken = np.sort(picks[:, :k], axis=1)
+            for j in range(k):
+                x += x >= taken[:, j]
+            short = k >= n  # K(a) has fewer cells than |J|: revisit its cells in turn
+            x = np.where(short, k % np.maximum(n, 1), x)
+            picks[:, k] = x
+        return self.k_cells[origin[:, None], action[:, None], picks]
+
+    def _legs(self, origin: np.ndarray, visits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Best visiting order: (visits reordered, leg lengths (P, |J|+1) in metres)."""
+        g = self.grid
+        start = g.station_cells[origin]
+        ordered = visits[:, self.perms]  # (P, perms, J)
+        first = g.cell_distance[start[:, None], ordered[:, :, 0]]
+        between = g.cell_distance[ordered[:, :, :-1], ordered[:, :, 1:]]
+        last = ordered[:, :, -1]
+        home = g.station_to_cell[g.nearest_station[last], last]
+        total = first + between.sum(-1) + home
+        best = np.argmin(total, axis=1)  # ties: the first order in lexicographic order
+        rows = np.arange(len(visits))
+        chosen = ordered[rows, best]
+        legs = np.concatenate(
+            [first[rows, best][:, None], between[rows, best], home[rows, best][:, None]], axis=1
+        )
+        return chosen, legs
+
+    def _min_minutes(self, origin: np.ndarray, visits: np.ndarray) -> np.ndarray:
+        _, legs = self._legs(origin, visits)
+        return self._leg_minutes(legs).sum(1) + self.J
+
+    def _leg_minutes(self, legs: np.ndarray) -> np.ndarray:
+        return np.ceil(legs / self.power.speed_mps / 60.0 - 1e-9).astype(np.int64)
+
+    def _timeline(self, origin: np.ndarray, visits: np.ndarray, rng: np.random.Generator) -> PlanBook:
+        pm, S, J = self.power, self.S, self.J
+        visits, legs = self._legs(origin, visits)
+        leg_min = self._leg_minutes(legs)
+        fly_min = leg_min.sum(1)
+        flight_s = legs.sum(1) / pm.speed_mps
+        usable = (1.0 - self.cfg.plans.reserve) * pm.battery_j
+
+        def joules(airtime_min: np.ndarray) -> np.ndarray:
+            return pm.flight_w * flight_s + pm.hover_w * (60.0 * airtime_min - flight_s)
+
+        e_min = joules(fly_min + J)
+        e_cap = np.minimum(usable, joules(np.full_like(fly_min, S)))
+        if np.any(e_min > e_cap + 1e-6):
+            raise PlanGenerationError(
+                "a trip that senses each visited cell for one minute already spends more than "
+                f"{1 - self.cfg.plans.reserve:.0%} of the battery: lower plans.reserve or "
+                "plans.visited_cells, or use smaller cells"
+            )
+        budget = e_min + rng.random(len(e_min)) * (e_cap - e_min)
+        # Largest airtime the budget pays for: hover power fills all non-flying time.
+        air = np.floor((budget - pm.flight_w * flight_s + pm.hover_w * flight_s) / (60.0 * pm.hover_w) + 1e-9)
+        air = np.clip(air.astype(np.int64), fly_min + J, S)
+        sense_total = air - fly_min
+        base, extra = np.divmod(sense_total, J)
+        sense = base[:, None] + (np.arange(J)[None, :] < extra[:, None])
+        cost = joules(air) / pm.battery_j
+
+        # Start minute of each sensing segment: legs and earlier segments before it.
+        seg_start = np.cumsum(leg_min[:, :J], axis=1) + np.concatenate(
+            [np.zeros((len(sense), 1), dtype=np.int64), np.cumsum(sense[:, :-1], axis=1)], axis=1
+        )
+        seg_len = sense.ravel()
+        seg_first = (visits * S + seg_start).ravel()
+        offsets = np.zeros(len(cost) + 1, dtype=np.int64)
+        np.cumsum(sense_total, out=offsets[1:])
+        seg_offsets = np.repeat(np.cumsum(seg_len) - seg_len, seg_len)
+        ones = (np.repeat(seg_first, seg_len) + (np.arange(seg_len.sum()) - seg_offsets)).astype(np.int32)
+        dest = self.grid.nearest_station[visits[:, -1]]
+        return PlanBook(
+            drones=len(origin) // (N_ACTIONS * self.L),
+            per_group=self.L,
+            cells=self.grid.cells,
+            slots=S,
+            ones=ones,
+            offsets=offsets,
+            cost=cost,
+            origin=origin,
+            dest=dest,
+            visits=visits,
+            sense_min=sense,
+            flight_s=flight_s,
+            airtime_min=air,
+        )
