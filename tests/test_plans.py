@@ -120,3 +120,18 @@ def test_impossible_scenario_is_refused_clearly():
     cfg = ScenarioConfig(grid={"rows": 8, "cols": 8, "cell_m": 1500.0}, stations=4, drones=2)
     with pytest.raises(PlanGenerationError, match="no feasible plan|battery"):
         PlanGenerator(cfg).generate(np.array([0, 1]), np.random.default_rng(0))
+
+
+def test_random_destinations_for_the_epos_baseline():
+    cfg = ScenarioConfig(drones=4, plans={"per_group": 32})
+    gen = PlanGenerator(cfg)
+    book = gen.generate(np.arange(4), np.random.default_rng(1), random_destinations=True)
+    g = gen.grid
+    assert set(book.dest.tolist()) == {0, 1, 2, 3}
+    assert (book.dest != g.nearest_station[book.visits[:, -1]]).any()
+    pm = PowerModel.from_config(cfg.energy)
+    for p in range(0, book.total, 29):
+        route = [g.station_cells[book.origin[p]], *book.visits[p], g.station_cells[book.dest[p]]]
+        dist = sum(g.cell_distance[a, b] for a, b in zip(route, route[1:]))
+        assert book.flight_s[p] == pytest.approx(dist / pm.speed_mps)
+    assert book.airtime_min.max() <= cfg.timeslots

@@ -2,7 +2,7 @@
 
 A plan of drone u in direction a: draw |J| distinct cells from the search range K(a), visit them
 in the order that makes the whole trip shortest (origin → J → the station nearest the last
-visited cell; exact, over all orders), then lay out a timeline in whole minutes:
+visited cell, or a random station for the EPOS baseline; exact, over all orders), then lay out a timeline in whole minutes:
 
     leg 0 (flying) | hover-sense J_1 | leg 1 | hover-sense J_2 | ... | last leg home
 
@@ -98,19 +98,27 @@ class PlanGenerator:
                 self.k_cells[m, a, : len(r)] = r
         self.perms = np.array(list(itertools.permutations(range(self.J))), dtype=np.int64)
 
-    def generate(self, stations: np.ndarray, rng: np.random.Generator) -> PlanBook:
-        """Plans for drones standing at `stations` (one station index per drone)."""
+    def generate(
+        self, stations: np.ndarray, rng: np.random.Generator, random_destinations: bool = False
+    ) -> PlanBook:
+        """Plans for drones standing at `stations` (one station index per drone).
+
+        With `random_destinations` (the EPOS baseline, §6.2) every plan lands at a station drawn
+        uniformly at random instead of the one nearest its last visited cell.
+        """
         stations = np.asarray(stations, dtype=np.int64)
         U, L, J = len(stations), self.L, self.J
         P = U * N_ACTIONS * L
         origin = np.repeat(stations, N_ACTIONS * L)
         action = np.tile(np.repeat(np.arange(N_ACTIONS), L), U)
+        dest = rng.integers(0, self.cfg.stations, P) if random_destinations else None
         visits = np.empty((P, J), dtype=np.int64)
         feasible = np.zeros(P, dtype=bool)
         todo = np.arange(P)
         for _attempt in range(64):  # redraw only infeasible plans; rare on sane maps
             visits[todo] = self._draw_cells(origin[todo], action[todo], rng)
-            feasible[todo] = self._min_minutes(origin[todo], visits[todo]) <= self.S
+            d = None if dest is None else dest[todo]
+            feasible[todo] = self._min_minutes(origin[todo], visits[todo], d) <= self.S
             todo = np.flatnonzero(~feasible)
             if todo.size == 0:
                 break
@@ -122,7 +130,7 @@ class PlanGenerator:
                 f"{self.power.speed_mps} m/s on a {self.grid.rows}×{self.grid.cols} grid of "
                 f"{self.grid.cell_m} m cells (use fewer visited cells, smaller cells or longer periods)"
             )
-        return self._timeline(origin, visits, rng)
+        return self._timeline(origin, visits, dest, rng)
 
     # -- steps -------------------------------------------------------------------------------
 
@@ -143,7 +151,14 @@ class PlanGenerator:
             picks[:, k] = x
         return self.k_cells[origin[:, None], action[:, None], picks]
 
-    def _legs(self, origin: np.ndarray, visits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _destination(self, visits_last: np.ndarray, dest: np.ndarray | None) -> np.ndarray:
+        if dest is None:
+            return self.grid.nearest_station[visits_last]
+        return np.broadcast_to(dest[:, None], visits_last.shape) if visits_last.ndim == 2 else dest
+
+    def _legs(
+        self, origin: np.ndarray, visits: np.ndarray, dest: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Best visiting order: (visits reordered, leg lengths (P, |J|+1) in metres)."""
         g = self.grid
         start = g.station_cells[origin]
@@ -151,7 +166,7 @@ class PlanGenerator:
         first = g.cell_distance[start[:, None], ordered[:, :, 0]]
         between = g.cell_distance[ordered[:, :, :-1], ordered[:, :, 1:]]
         last = ordered[:, :, -1]
-        home = g.station_to_cell[g.nearest_station[last], last]
+        home = g.station_to_cell[self._destination(last, dest), last]
         total = first + between.sum(-1) + home
         best = np.argmin(total, axis=1)  # ties: the first order in lexicographic order
         rows = np.arange(len(visits))
@@ -161,16 +176,18 @@ class PlanGenerator:
         )
         return chosen, legs
 
-    def _min_minutes(self, origin: np.ndarray, visits: np.ndarray) -> np.ndarray:
-        _, legs = self._legs(origin, visits)
+    def _min_minutes(self, origin: np.ndarray, visits: np.ndarray, dest: np.ndarray | None) -> np.ndarray:
+        _, legs = self._legs(origin, visits, dest)
         return self._leg_minutes(legs).sum(1) + self.J
 
     def _leg_minutes(self, legs: np.ndarray) -> np.ndarray:
         return np.ceil(legs / self.power.speed_mps / 60.0 - 1e-9).astype(np.int64)
 
-    def _timeline(self, origin: np.ndarray, visits: np.ndarray, rng: np.random.Generator) -> PlanBook:
+    def _timeline(
+        self, origin: np.ndarray, visits: np.ndarray, dest: np.ndarray | None, rng: np.random.Generator
+    ) -> PlanBook:
         pm, S, J = self.power, self.S, self.J
-        visits, legs = self._legs(origin, visits)
+        visits, legs = self._legs(origin, visits, dest)
         leg_min = self._leg_minutes(legs)
         fly_min = leg_min.sum(1)
         flight_s = legs.sum(1) / pm.speed_mps
@@ -206,7 +223,7 @@ class PlanGenerator:
         np.cumsum(sense_total, out=offsets[1:])
         seg_offsets = np.repeat(np.cumsum(seg_len) - seg_len, seg_len)
         ones = (np.repeat(seg_first, seg_len) + (np.arange(seg_len.sum()) - seg_offsets)).astype(np.int32)
-        dest = self.grid.nearest_station[visits[:, -1]]
+        dest = self._destination(visits[:, -1], dest)
         return PlanBook(
             drones=len(origin) // (N_ACTIONS * self.L),
             per_group=self.L,

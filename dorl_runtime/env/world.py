@@ -72,7 +72,13 @@ def split_bounds(total: int, train_fraction: float, split: str) -> tuple[int, in
 
 
 class World:
-    def __init__(self, cfg: ScenarioConfig, values: np.ndarray, selector: PlanSelector | None = None) -> None:
+    def __init__(
+        self,
+        cfg: ScenarioConfig,
+        values: np.ndarray,
+        selector: PlanSelector | None = None,
+        random_destinations: bool = False,
+    ) -> None:
         values = np.asarray(values)
         if values.ndim != 3:
             raise WorldError(f"testbed values must be periods × cells × slots, got shape {values.shape}")
@@ -88,6 +94,7 @@ class World:
         self.power = PowerModel.from_config(cfg.energy)
         self.generator = PlanGenerator(cfg, self.grid)
         self.selector = selector
+        self.random_destinations = random_destinations
         lo, hi = split_bounds(T_all, cfg.train_fraction, "train")
         self.coef = fit_ols(values[lo:hi], PREDICTION_LAGS)
         self.lo, self.hi = split_bounds(T_all, cfg.train_fraction, cfg.split)
@@ -115,7 +122,7 @@ class World:
         self.last_own = np.zeros((self.U, self.N))
         self.last_aggregate = np.zeros(self.N)
         self.battery_left = np.ones(self.U)
-        self.book = self.generator.generate(self.stations, self.rng)
+        self.book = self.generator.generate(self.stations, self.rng, self.random_destinations)
 
     @property
     def period(self) -> int:
@@ -181,7 +188,7 @@ class World:
         self.battery_left = 1.0 - energy
         self.t += 1
         if not self.done:
-            self.book = self.generator.generate(self.stations, self.rng)
+            self.book = self.generator.generate(self.stations, self.rng, self.random_destinations)
         return outcome
 
     # -- observations (SPEC §4) --------------------------------------------------------------
