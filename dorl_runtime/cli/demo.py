@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         tb = load_testbed(cfg.testbed)
         rows = {}
         for name, factory in methods_available().items():
-            world = World(cfg, tb.values, factory() if factory else None)
+            world = World(cfg, tb.values, factory() if factory else None, random_destinations=name == "epos")
             method = "greedy" if name == "greedy" else "random-directions"
             log.info("running", method=name, drones=cfg.drones, periods=cfg.periods, testbed=cfg.testbed)
             res = run_episode(world, method, seed=cfg.seed)
