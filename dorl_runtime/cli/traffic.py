@@ -4,18 +4,134 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import sys
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("traffic", help="Build or inspect traffic testbeds (required sensing values).")
+    p = sub.add_parser("traffic", help="Build or inspect traffic testbeds (required sensing values V[t,n,s]).")
     tsub = p.add_subparsers(dest="traffic_command", required=True, metavar="ACTION")
+
+    b = tsub.add_parser(
+        "build", help="Simulate a SUMO scenario with libsumo and count vehicles per cell and minute.",
+        description="--source grid (default) builds the embedded generated city (--variant dense|sparse); "
+                    "--source FILE.sumocfg, or --net with --routes, builds a user's scenario. A scenario "
+                    "shorter than the requested periods is repeated with time-of-day scaling.",
+    )
+    b.add_argument("--source", default=None, help="'grid' (default) or a .sumocfg file.")
+    b.add_argument("--variant", choices=["dense", "sparse"], default=None, help="Grid city demand (default dense).")
+    b.add_argument("--net", help="A .net.xml (instead of a .sumocfg).")
+    b.add_argument("--routes", help="Route files, comma separated (with --net).")
+    b.add_argument("--additional", help="Additional files, comma separated (with --net).")
+    b.add_argument("--origin", help="South-west corner x,y of the window in network metres (default: centred).")
+    b.add_argument("--size", default="1600", help="Window side in metres, or W,H (default 1600).")
+    b.add_argument("--cell", type=float, default=200.0, help="Cell side in metres (default 200).")
+    b.add_argument("--warmup", type=float, default=None,
+                   help="Warm-up minutes dropped before period 0 (default 15 for grid, 10 otherwise).")
+    b.add_argument("--periods", type=int, default=100, help="Periods of 30 minutes (default 100 = 50 hours).")
+    b.add_argument("--max-minutes", type=int, default=None,
+                   help="Simulate at most this many counted minutes of a user's scenario; the rest is tiled.")
+    b.add_argument("--seed", type=int, default=None, help="Seed (grid default 1; a scenario keeps its own if unset).")
+    b.add_argument("--start-hour", type=int, default=0, help="Grid: clock hour at which period 0 starts (default 0).")
+    b.add_argument("--clock", default="08:00",
+                   help="User scenario: time of day at the simulation's begin, for tiling (default 08:00).")
+    b.add_argument("--step-length", type=float, default=1.0, help="SUMO step in seconds, at most 1 (default 1).")
+    b.add_argument("--out", help="Output .npz (default VARIANT.npz or SCENARIO.npz in the current folder).")
+    b.add_argument("--keep-dir", help="Grid: keep the generated network, trips and routes in this folder.")
+    b.add_argument("--no-progress", action="store_true", help="No progress bar or progress log lines.")
+    b.set_defaults(func=run_build)
+
     info = tsub.add_parser("info", help="Describe a testbed: FILE, or 'dense' / 'sparse' (shipped).")
     info.add_argument("testbed", help="Path to a testbed .npz, or dense / sparse.")
     info.add_argument("--json", action="store_true", help="Print one JSON object.")
     info.set_defaults(func=run_info)
 
 
-def run_info(args: argparse.Namespace) -> int:
+def _floats(text: str, n: tuple[int, ...], flag: str) -> tuple[float, ...]:
     from dorl_runtime.cli.main import UserError
 
-    raise UserError(f"traffic info: testbed {args.testbed!r} is not available yet")
+    try:
+        vals = tuple(float(v) for v in text.replace("x", ",").split(","))
+    except ValueError:
+        raise UserError(f"{flag} {text!r}: expected numbers separated by commas") from None
+    if len(vals) not in n:
+        raise UserError(f"{flag} {text!r}: expected {' or '.join(map(str, n))} numbers")
+    return vals
+
+
+def _files(text: str | None) -> list[str]:
+    return [p for p in (text or "").split(",") if p]
+
+
+def run_build(args: argparse.Namespace) -> int:
+    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.env.traffic.build import build_grid, build_scenario, default_out
+    from dorl_runtime.env.traffic.testbed import TestbedError, save_testbed, testbed_info
+    from dorl_runtime.logs import get_logger
+
+    log = get_logger("dorl.traffic")
+    source = args.source or ("grid" if args.net is None else None)
+    try:
+        if source == "grid":
+            if args.net or args.routes or args.additional or args.origin:
+                raise UserError("--net/--routes/--additional/--origin are for a user's scenario, not --source grid")
+            variant = args.variant or "dense"
+            tb = build_grid(variant, periods=args.periods, seed=1 if args.seed is None else args.seed,
+                            start_hour=args.start_hour,
+                            warmup_min=15.0 if args.warmup is None else args.warmup,
+                            step_length=args.step_length, keep_dir=args.keep_dir, progress=not args.no_progress)
+            out = Path(args.out) if args.out else default_out("grid", variant)
+        else:
+            if args.variant:
+                raise UserError("--variant is for --source grid only")
+            size = _floats(args.size, (1, 2), "--size")
+            origin = _floats(args.origin, (2,), "--origin") if args.origin else None
+            tb = build_scenario(
+                source, net=args.net, routes=_files(args.routes), additional=_files(args.additional),
+                origin=origin, size=(size[0], size[-1]), cell=args.cell,
+                warmup_min=10.0 if args.warmup is None else args.warmup, periods=args.periods,
+                max_minutes=args.max_minutes, seed=args.seed, clock=args.clock, step_length=args.step_length,
+                progress=not args.no_progress, command=shlex.join(["dorl", *sys.argv[1:]]) if sys.argv[1:] else None,
+            )
+            out = Path(args.out) if args.out else default_out(source or args.net, "")
+        save_testbed(out, tb)
+    except TestbedError as err:
+        raise UserError(str(err)) from None
+    info = testbed_info(tb)
+    log.info("testbed written", out=str(out), shape=info["shape"], vehicles_per_hour=info["vehicles_per_hour"],
+             tiled=tb.provenance.get("tiled"), sim_minutes_per_s=tb.provenance.get("sim_minutes_per_s"))
+    return 0
+
+
+def run_info(args: argparse.Namespace) -> int:
+    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed, testbed_info
+
+    try:
+        tb = load_testbed(args.testbed)
+    except TestbedError as err:
+        raise UserError(str(err)) from None
+    info = testbed_info(tb)
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    prov = tb.provenance
+    w = prov.get("window", {})
+    print(f"testbed        {args.testbed}")
+    print(f"shape          {info['shape'][0]} periods × {info['shape'][1]} cells ({tb.rows}×{tb.cols}, "
+          f"{tb.cell_m:g} m) × {info['shape'][2]} slots = {info['hours']:g} h from {prov.get('start_clock', '?')}")
+    print(f"source         {prov.get('source')}" + (f" ({prov['variant']})" if prov.get("variant") else ""))
+    print(f"window         origin {w.get('origin')} size {w.get('size')} m")
+    print(f"vehicles/hour  {info['vehicles_per_hour']:g} entering the window")
+    print(f"total          {info['total']} vehicle-cell-minutes; busiest cell {info['busiest_cell']['index']} "
+          f"(row {info['busiest_cell']['row']}, col {info['busiest_cell']['col']}) with {info['busiest_cell']['total']}")
+    pp = info["per_period"]
+    print(f"per period     min {min(pp)}  mean {sum(pp) / len(pp):.0f}  max {max(pp)} (period {pp.index(max(pp))})")
+    print(f"cell-minute    max {info['max_cell_minute']}  mean {info['mean_cell_minute']:g}  "
+          f"empty {100 * info['empty_cell_minutes']:.1f} %")
+    print(f"built          {prov.get('built_at')} with {prov.get('sumo_version')}, seed {prov.get('seed')}, "
+          f"warm-up {prov.get('warmup_min')} min" + (", TILED (scenario repeated)" if prov.get("tiled") else ""))
+    if prov.get("command"):
+        print(f"rebuild        {prov['command']}")
+    return 0

@@ -1,0 +1,97 @@
+"""A user's SUMO scenario (.sumocfg, or net + route files) made ready for libsumo.
+
+Only the scenario's inputs and behaviour options are used: its output and report options are
+dropped (a testbed build must not write tripinfos, logs or detector files into the scenario's
+folder, which may be read-only). Input files are linked into a private work folder, so that
+files the scenario's own additional files write (detector outputs given by relative paths)
+land in that folder too.
+"""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dorl_runtime.env.traffic.testbed import TestbedError
+
+_DROPPED_SECTIONS = {"output", "report", "gui_only"}
+_DROPPED_OPTIONS = {"end"}  # the build decides how long to simulate
+
+
+@dataclass(frozen=True)
+class Scenario:
+    label: str  # how errors and provenance name it
+    net_file: Path  # the original network file (window bounds)
+    sumo_args: list[str]  # input options for libsumo.start
+    files: dict = field(default_factory=dict)  # role -> original paths, for provenance
+
+
+def _split_files(value: str) -> list[str]:
+    return [p for p in value.replace(",", " ").split() if p]
+
+
+def _link_inputs(paths: list[Path], workdir: Path, role: str, label: str) -> list[str]:
+    out = []
+    for i, p in enumerate(paths):
+        if not p.is_file():
+            raise TestbedError(f"{label}: {role} file {p} does not exist")
+        link = workdir / f"{role}{i}-{p.name}"
+        os.symlink(p.resolve(), link)
+        out.append(str(link))
+    return out
+
+
+def from_files(net: str | os.PathLike, routes: list[str], additional: list[str], workdir: Path) -> Scenario:
+    net_p = Path(net)
+    label = f"scenario {net_p}"
+    if not net_p.is_file():
+        raise TestbedError(f"{label}: network file {net_p} does not exist")
+    if not routes:
+        raise TestbedError(f"{label}: give at least one route file (--routes)")
+    args = ["-n", _link_inputs([net_p], workdir, "net", label)[0]]
+    args += ["-r", ",".join(_link_inputs([Path(r) for r in routes], workdir, "routes", label))]
+    if additional:
+        args += ["-a", ",".join(_link_inputs([Path(a) for a in additional], workdir, "additional", label))]
+    files = {"net": str(net_p.resolve()), "routes": [str(Path(r).resolve()) for r in routes],
+             "additional": [str(Path(a).resolve()) for a in additional]}
+    return Scenario(label, net_p, args, files)
+
+
+def from_sumocfg(cfg: str | os.PathLike, workdir: Path) -> Scenario:
+    cfg_p = Path(cfg)
+    label = f"scenario {cfg_p}"
+    if not cfg_p.is_file():
+        raise TestbedError(f"{label}: no such file")
+    try:
+        tree = ET.parse(cfg_p)
+    except ET.ParseError as err:
+        raise TestbedError(f"{label}: not valid XML ({err})") from None
+    root = tree.getroot()
+    if root.tag not in ("configuration", "sumoConfiguration"):
+        raise TestbedError(f"{label}: root element <{root.tag}> is not a SUMO configuration")
+    base = cfg_p.resolve().parent
+    net_file: Path | None = None
+    files: dict = {}
+    for section in list(root):
+        if section.tag in _DROPPED_SECTIONS:
+            root.remove(section)
+            continue
+        for opt in list(section):
+            if opt.tag in _DROPPED_OPTIONS:
+                section.remove(opt)
+                continue
+            value = opt.get("value")
+            if section.tag == "input" and value is not None and (opt.tag.endswith("-file") or opt.tag.endswith("-files")):
+                paths = [p if p.is_absolute() else base / p for p in map(Path, _split_files(value))]
+                links = _link_inputs(paths, workdir, opt.tag, label)
+                opt.set("value", ",".join(links))
+                files[opt.tag] = [str(p) for p in paths]
+                if opt.tag == "net-file":
+                    net_file = paths[0]
+    if net_file is None:
+        raise TestbedError(f"{label}: the configuration names no <net-file>")
+    clean = workdir / "scenario.sumocfg"
+    tree.write(clean)
+    return Scenario(label, net_file, ["-c", str(clean)], files)
