@@ -1,0 +1,355 @@
+"""The I-EPOS agent as a pure state machine: `agent.handle(event) -> list[effect]`.
+
+It does no I/O and reads no clock: time arrives in events, randomness through the generator it
+is given, and everything it wants done (send, arm a timer, report) comes back as effects. One
+driver runs many cores over an in-memory bus (`engine.py`); another runs one per process over
+Zenoh. The algorithm follows I-EPOS (`MultiObjectiveIEPOSAgent` with the multi-objective plan
+selector), including its operation order, so a run with the reference's seed and tree selects
+the reference's plans:
+
+- bottom-up, once every child has reported: from the second iteration of a view on, try all 2^k
+  keep/accept combinations of the children's new subtree responses against the predicted global
+  response (G_prev − Σ children's previous responses + combination) and keep the best; then pick
+  the own plan p minimising the objective on G_prev − own_prev − A_prev + A + p (the first
+  iteration of a view has no global view: G_prev = own_prev = A_prev = 0);
+- top-down: the root's subtree sum is the global response; each child gets it with one
+  approve/reject flag, and a rejected subtree reverts to its previous selections.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from dorl_runtime.epos.costs import GlobalCost, local_costs
+from dorl_runtime.epos.kernels import PlanBatch, reservoir_argmin, score_combinations, score_plans
+from dorl_runtime.epos.messages import (
+    CancelTimer, Deliver, Down, Effect, Event, Finished, GlobalResponse, MembershipChanged, Message,
+    Phase, PlanSelected, Rejected, Send, SetTimer, Stalled, Start, TimerFired, TimerKey, Up,
+)
+from dorl_runtime.epos.plans import PlanSet
+from dorl_runtime.epos.problem import EposConfig
+from dorl_runtime.epos.tree import TreeView, view_of
+
+_MAX_BUFFERED = 256  # messages held for a later iteration or view before the oldest is dropped
+
+
+class LocalProtocolError(RuntimeError):
+    """The driver misused the core (an event out of order, an agent outside the membership)."""
+
+
+class EposAgent:
+    """One agent's I-EPOS state; see the module docstring."""
+
+    def __init__(
+        self,
+        agent_id: int,
+        plans: PlanSet,
+        *,
+        config: EposConfig,
+        model: GlobalCost,
+        members: Sequence[int],
+        rng,
+        alpha: float = 0.0,
+        beta: float = 0.0,
+        run: int = 0,
+        epoch: int = 0,
+    ) -> None:
+        self.id = int(agent_id)
+        self._plans = plans
+        self._cfg = config
+        self._model = model
+        self._rng = rng
+        self._local = local_costs(config.local_cost, plans.costs)
+        self._batch = PlanBatch.single(plans, self._local, model)
+        self._alpha = np.array([float(alpha)])
+        self._beta = np.array([float(beta)])
+        self.run = int(run)
+        self.epoch = int(epoch)
+        view = view_of(self.id, members, config.children)
+        if view is None:
+            raise LocalProtocolError(f"agent {self.id} is not in the membership {tuple(members)}")
+        self.view: TreeView = view
+        self.phase = Phase.IDLE
+        self.iteration = 0
+        self._timer: TimerKey | None = None
+        self._buffer: list[Message] = []
+        self._last_up: Up | None = None
+        self._last_down: dict[int, Down] = {}
+        self._last_cost: float | None = None
+        self._unchanged = 0
+        self.selected = -1
+        self._reset_view_state()
+
+    # --- public -------------------------------------------------------------------------------
+
+    def handle(self, event: Event) -> list[Effect]:
+        out: list[Effect] = []
+        if isinstance(event, Deliver):
+            self._on_message(event.message, out)
+        elif isinstance(event, TimerFired):
+            self._on_timer(event.key, event.now, out)
+        elif isinstance(event, MembershipChanged):
+            self._on_view(event, out)
+        elif isinstance(event, Start):
+            if self.phase is not Phase.IDLE:
+                raise LocalProtocolError(f"agent {self.id} started twice")
+            self._begin_iteration(out)
+        else:
+            raise LocalProtocolError(f"unknown event {event!r}")
+        return out
+
+    @property
+    def global_response(self) -> np.ndarray:
+        return self._G
+
+    # --- state --------------------------------------------------------------------------------
+
+    def _reset_view_state(self) -> None:
+        """Forget everything learnt under the previous view (reference: `reset()`)."""
+        dim = self._plans.dim
+        self._fresh = True  # the first iteration of a view: no global knowledge
+        self._n = 0
+        self._G = np.zeros(dim)
+        self._gd = self._gq = 0.0
+        self._A = np.zeros(dim)
+        self._prev_A = np.zeros(dim)
+        self._ad = self._aq = self._prev_ad = self._prev_aq = 0.0
+        self._sub: list[np.ndarray] = []
+        self._sub_d: list[float] = []
+        self._sub_q: list[float] = []
+        self._prev_sub: list[np.ndarray] = []
+        self._prev_sub_d: list[float] = []
+        self._prev_sub_q: list[float] = []
+        self._approvals: list[bool] = []
+        self._prev_sel = -1  # the zero plan, local cost 0
+        self._inbox: dict[int, Up] = {}
+        self._last_up = None
+        self._last_down = {}
+        self._last_cost = None
+        self._unchanged = 0
+
+    def _roll(self) -> None:
+        """What this iteration produced becomes 'previous' (reference: `initIteration()`)."""
+        self._prev_sel = self.selected
+        self._prev_A, self._A = self._A, np.zeros(self._plans.dim)
+        self._prev_sub, self._sub = self._sub, []
+        self._prev_sub_d, self._sub_d = self._sub_d, []
+        self._prev_sub_q, self._sub_q = self._sub_q, []
+        self._prev_ad, self._prev_aq = self._ad, self._aq
+        self._ad = self._aq = 0.0
+        self._approvals = []
+
+    # --- iteration flow -----------------------------------------------------------------------
+
+    def _begin_iteration(self, out: list[Effect]) -> None:
+        if not self._fresh:
+            self._roll()
+        self._inbox = {}
+        if self.view.is_leaf:
+            self._go_up(out)
+        else:
+            self.phase = Phase.WAIT_UP
+            self._arm(out)
+            self._replay(out)
+
+    def _go_up(self, out: list[Effect]) -> None:
+        self._disarm(out)
+        msgs = [self._inbox[c] for c in self.view.children]
+        self._inbox = {}
+        if self._fresh:
+            self._n = 1 + sum(m.subtree_size for m in msgs)
+        self._choose_children(msgs)
+        self._choose_plan()
+        response = self._A.copy()
+        self._plans.add_to(response, self.selected)
+        own = float(self._local[self.selected])
+        dsum, dsq = self._ad + own, self._aq + own * own
+        if self.view.is_root:
+            final = self._root_decides_final(response)
+            down = Down(self.run, self.epoch, self.iteration, self.id, self._n, True, final, response, dsum, dsq)
+            self._go_down(down, out)
+            return
+        up = Up(self.run, self.epoch, self.iteration, self.id, self._n, response, dsum, dsq)
+        self._last_up = up
+        out.append(Send(self.view.parent, up))
+        self.phase = Phase.WAIT_DOWN
+        self._arm(out)
+        self._replay(out)
+
+    def _choose_children(self, msgs: list[Up]) -> None:
+        k = len(msgs)
+        new = [m.response for m in msgs]
+        new_d = [m.dsum for m in msgs]
+        new_q = [m.dsq for m in msgs]
+        if self._fresh or k == 0:
+            approvals = [True] * k
+        else:
+            others = self._G.copy()
+            others_d, others_q = self._gd, self._gq
+            for j in range(k):
+                others -= self._prev_sub[j]
+                others_d -= self._prev_sub_d[j]
+                others_q -= self._prev_sub_q[j]
+            obj = score_combinations(
+                self._model, others[None], np.stack(self._prev_sub)[None], np.stack(new)[None],
+                np.array([others_d]), np.array([others_q]),
+                np.array([self._prev_sub_d]), np.array([new_d]), np.array([self._prev_sub_q]), np.array([new_q]),
+                np.array([float(self._n)]), self._alpha, self._beta,
+            )
+            choice = reservoir_argmin(obj[0], self._rng)
+            approvals = [bool((choice >> j) & 1) for j in range(k)]
+        self._approvals = approvals
+        self._sub, self._sub_d, self._sub_q = [], [], []
+        self._A = np.zeros(self._plans.dim)
+        self._ad = self._aq = 0.0
+        for j in range(k):
+            keep_new = approvals[j]
+            s = new[j] if keep_new else self._prev_sub[j]
+            d = new_d[j] if keep_new else self._prev_sub_d[j]
+            q = new_q[j] if keep_new else self._prev_sub_q[j]
+            self._sub.append(s)
+            self._sub_d.append(d)
+            self._sub_q.append(q)
+            self._A += s
+            self._ad += d
+            self._aq += q
+
+    def _choose_plan(self) -> None:
+        base = self._G.copy()
+        if self._prev_sel >= 0:
+            self._plans.add_to(base, self._prev_sel, -1.0)
+        base -= self._prev_A
+        base += self._A
+        prev_own = float(self._local[self._prev_sel]) if self._prev_sel >= 0 else 0.0
+        cur_d = self._gd - self._prev_ad + self._ad - prev_own
+        cur_q = self._gq - self._prev_aq + self._aq - prev_own * prev_own
+        obj = score_plans(self._model, base[None], self._batch, np.array([cur_d]), np.array([cur_q]),
+                          np.array([float(self._n)]), self._alpha, self._beta)
+        self.selected = reservoir_argmin(obj[0], self._rng)
+
+    def _root_decides_final(self, response: np.ndarray) -> bool:
+        if self.iteration + 1 >= self._cfg.iterations:
+            return True
+        if self._cfg.converge_after is None:
+            return False
+        cost = float(self._model(response))
+        self._unchanged = self._unchanged + 1 if cost == self._last_cost else 0
+        self._last_cost = cost
+        return self._unchanged >= self._cfg.converge_after
+
+    def _go_down(self, msg: Down, out: list[Effect]) -> None:
+        self._disarm(out)
+        if not self.view.is_root:
+            self._n = msg.agents
+        self._G = msg.response
+        self._gd, self._gq = msg.dsum, msg.dsq
+        if not msg.approved and self._prev_sel >= 0:
+            self.selected = self._prev_sel
+            self._A = self._prev_A
+            self._sub, self._sub_d, self._sub_q = list(self._prev_sub), list(self._prev_sub_d), list(self._prev_sub_q)
+            self._ad, self._aq = self._prev_ad, self._prev_aq
+            self._approvals = [False] * len(self._approvals)
+        for child, ok in zip(self.view.children, self._approvals):
+            down = Down(self.run, self.epoch, self.iteration, self.id, self._n, ok, msg.final,
+                        msg.response, msg.dsum, msg.dsq)
+            self._last_down[child] = down
+            out.append(Send(child, down))
+        out.append(PlanSelected(self.id, self.iteration, self.selected))
+        if self.view.is_root:
+            out.append(GlobalResponse(self.iteration, msg.response, msg.dsum, msg.dsq, self._n))
+        self.iteration += 1
+        self._fresh = False
+        if msg.final or self.iteration >= self._cfg.iterations:
+            self.phase = Phase.DONE
+            out.append(Finished(self.id, self.selected, self.iteration))
+        else:
+            self._begin_iteration(out)
+
+    # --- messages, timers, views ---------------------------------------------------------------
+
+    def _on_message(self, msg: Message, out: list[Effect]) -> None:
+        if msg.run != self.run:
+            out.append(Rejected(self.id, msg, f"run {msg.run}, expected {self.run}"))
+            return
+        if msg.epoch < self.epoch or self.phase in (Phase.DONE, Phase.LEFT):
+            return  # stale: an older view's or a finished run's traffic
+        if msg.epoch > self.epoch or msg.iteration > self.iteration or self.phase is Phase.IDLE:
+            self._hold(msg, out)
+            return
+        if msg.iteration < self.iteration:
+            return  # a resend or duplicate of something already handled
+        if isinstance(msg, Up):
+            if msg.sender not in self.view.children:
+                out.append(Rejected(self.id, msg, f"agent {msg.sender} is not a child of {self.id}"))
+            elif self.phase is Phase.WAIT_UP and msg.sender not in self._inbox:
+                self._inbox[msg.sender] = msg
+                if len(self._inbox) == len(self.view.children):
+                    self._go_up(out)
+        elif isinstance(msg, Down):
+            if msg.sender != self.view.parent:
+                out.append(Rejected(self.id, msg, f"agent {msg.sender} is not the parent of {self.id}"))
+            elif self.phase is Phase.WAIT_DOWN:
+                self._go_down(msg, out)
+
+    def _hold(self, msg: Message, out: list[Effect]) -> None:
+        self._buffer.append(msg)
+        if len(self._buffer) > _MAX_BUFFERED:
+            out.append(Rejected(self.id, self._buffer.pop(0), "too many messages ahead of this agent"))
+
+    def _replay(self, out: list[Effect]) -> None:
+        ready = [m for m in self._buffer if m.epoch == self.epoch and m.iteration == self.iteration]
+        if not ready:
+            return
+        self._buffer = [m for m in self._buffer if m not in ready and m.epoch >= self.epoch]
+        for m in ready:
+            self._on_message(m, out)
+
+    def _arm(self, out: list[Effect]) -> None:
+        if self._cfg.timeout is None:
+            return
+        self._timer = TimerKey(self.epoch, self.iteration, self.phase)
+        out.append(SetTimer(self._timer, self._cfg.timeout))
+
+    def _disarm(self, out: list[Effect]) -> None:
+        if self._timer is not None:
+            out.append(CancelTimer(self._timer))
+            self._timer = None
+
+    def _on_timer(self, key: TimerKey, now: float, out: list[Effect]) -> None:
+        if key != self._timer or self.phase is not key.phase:
+            return  # a timer for a wait that is already over
+        if self.phase is Phase.WAIT_UP:
+            missing = tuple(c for c in self.view.children if c not in self._inbox)
+            for c in missing:  # the child may have missed our last top-down message
+                if c in self._last_down:
+                    out.append(Send(c, self._last_down[c]))
+        else:
+            missing = (self.view.parent,)
+            if self._last_up is not None:  # the parent may have missed our response
+                out.append(Send(self.view.parent, self._last_up))
+        out.append(Stalled(self.id, key, missing, now))
+        out.append(SetTimer(key, self._cfg.timeout))
+
+    def _on_view(self, ev: MembershipChanged, out: list[Effect]) -> None:
+        if ev.epoch <= self.epoch or self.phase in (Phase.DONE, Phase.LEFT):
+            return
+        self._disarm(out)
+        self.epoch = ev.epoch
+        self._buffer = [m for m in self._buffer if m.epoch >= ev.epoch]
+        view = view_of(self.id, ev.members, self._cfg.children)
+        if view is None:
+            self.phase = Phase.LEFT
+            self._buffer = []
+            return
+        self.view = view
+        self._reset_view_state()
+        self.iteration = ev.iteration
+        if self.phase is Phase.IDLE:
+            return  # Start will begin the first iteration of this view
+        if self.iteration >= self._cfg.iterations:
+            self.phase = Phase.DONE
+            out.append(Finished(self.id, self.selected, self.iteration))
+            return
+        self._begin_iteration(out)

@@ -1,0 +1,148 @@
+"""Read an I-EPOS dataset folder: `agent_<i>.plans` files and one `*.target` file.
+
+A plans file has one plan per line, `cost:v0,v1,...` (the cost is the plan's score: its
+discomfort or energy); a target file has the goal as one comma-separated line. Agent ids are the
+`<i>` of the file names; plan indices are line positions (blank lines are skipped, not counted).
+Every problem is refused with the file and, where there is one, the line.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dorl_runtime.epos.plans import PlanSet
+from dorl_runtime.epos.problem import EposProblem
+
+_AGENT_FILE = re.compile(r"^agent_(\d+)\.plans$")
+
+
+class DatasetError(ValueError):
+    """A dataset that cannot be read as I-EPOS plans and target."""
+
+
+@dataclass(frozen=True, slots=True)
+class EposDataset:
+    path: Path
+    ids: tuple[int, ...]
+    values: tuple[np.ndarray, ...]  # per agent (L, dim)
+    costs: tuple[np.ndarray, ...]  # per agent (L,)
+    target: np.ndarray | None
+    target_path: Path | None
+
+    @property
+    def dim(self) -> int:
+        return int(self.values[0].shape[1])
+
+    def problem(self) -> EposProblem:
+        """Plans as sparse sets where they are integer-valued and mostly zero, else dense."""
+        plans = tuple(PlanSet.from_dense_auto(v, c) for v, c in zip(self.values, self.costs))
+        return EposProblem(plans=plans, goal=self.target, ids=self.ids)
+
+
+def _parse_numbers(text: str, where: str, what: str) -> np.ndarray:
+    parts = [p.strip() for p in text.split(",")]
+    if any(p == "" for p in parts):
+        raise DatasetError(f"{where}: empty value in the {what}")
+    try:
+        values = np.array([float(p) for p in parts], dtype=np.float64)
+    except ValueError:
+        bad = next(p for p in parts if not _is_number(p))
+        raise DatasetError(f"{where}: {bad!r} in the {what} is not a number") from None
+    if not np.all(np.isfinite(values)):
+        raise DatasetError(f"{where}: the {what} has a non-finite value")
+    return values
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def read_plans(path: Path, max_plans: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(values (L, dim), costs (L,)) of one plans file."""
+    rows: list[np.ndarray] = []
+    costs: list[float] = []
+    with open(path, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            if max_plans is not None and len(rows) >= max_plans:
+                break
+            line = line.strip()
+            if not line:
+                continue
+            where = f"{path}:{lineno}"
+            cost_text, sep, vec_text = line.partition(":")
+            if not sep:
+                raise DatasetError(f"{where}: expected 'cost:v0,v1,...', found no ':'")
+            try:
+                cost = float(cost_text.strip())
+            except ValueError:
+                raise DatasetError(f"{where}: plan cost {cost_text.strip()!r} is not a number") from None
+            if math.isinf(cost):
+                raise DatasetError(f"{where}: plan cost is infinite")
+            values = _parse_numbers(vec_text, where, "plan")
+            if rows and values.size != rows[0].size:
+                raise DatasetError(f"{where}: plan has {values.size} values, the first plan of this file has {rows[0].size}")
+            rows.append(values)
+            costs.append(cost)
+    if not rows:
+        raise DatasetError(f"{path}: no plans")
+    return np.vstack(rows), np.array(costs)
+
+
+def read_target(path: Path) -> np.ndarray:
+    lines = [(n, l.strip()) for n, l in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if l.strip()]
+    if not lines:
+        raise DatasetError(f"{path}: the target file is empty")
+    if len(lines) > 1:
+        raise DatasetError(f"{path}:{lines[1][0]}: the target must be one comma-separated line")
+    return _parse_numbers(lines[0][1], f"{path}:{lines[0][0]}", "target")
+
+
+def find_target(folder: Path) -> Path | None:
+    targets = sorted(folder.glob("*.target"))
+    if len(targets) > 1:
+        names = ", ".join(t.name for t in targets)
+        raise DatasetError(f"{folder}: several target files ({names}); choose one with --target")
+    return targets[0] if targets else None
+
+
+def read_dataset(folder: str | Path, *, max_plans: int | None = None, target: str | Path | None = None,
+                 need_target: bool = True) -> EposDataset:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DatasetError(f"{folder}: not a folder")
+    if max_plans is not None and max_plans < 1:
+        raise DatasetError(f"the plan limit must be >= 1, got {max_plans}")
+    files = sorted(((int(m.group(1)), p) for p in folder.iterdir() if (m := _AGENT_FILE.match(p.name))),
+                   key=lambda t: t[0])
+    if not files:
+        raise DatasetError(f"{folder}: no agent_<i>.plans files")
+    ids, values, costs = [], [], []
+    for aid, path in files:
+        v, c = read_plans(path, max_plans)
+        if values and v.shape[1] != values[0].shape[1]:
+            raise DatasetError(f"{path}: plans have {v.shape[1]} values, {files[0][1].name} has {values[0].shape[1]}")
+        ids.append(aid)
+        values.append(v)
+        costs.append(c)
+    dim = values[0].shape[1]
+    # a cost without a goal (var) reads no target unless one is named
+    target_path = Path(target) if target is not None else find_target(folder) if need_target else None
+    goal = None
+    if target_path is not None:
+        if not target_path.is_file():
+            raise DatasetError(f"{target_path}: no such target file")
+        goal = read_target(target_path)
+        if goal.size != dim:
+            raise DatasetError(f"{target_path}: the target has {goal.size} values, plans have {dim}")
+    elif need_target:
+        raise DatasetError(f"{folder}: no *.target file (the chosen global cost needs a goal)")
+    return EposDataset(folder, tuple(ids), tuple(values), tuple(costs), goal, target_path)

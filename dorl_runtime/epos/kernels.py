@@ -1,0 +1,176 @@
+"""The arithmetic of one I-EPOS decision, batch-first, shared by the agent cores and the fast path.
+
+Every function takes a leading batch axis of agents (the cores pass a batch of one) and reduces
+only trailing axes, so each agent's numbers are the same bits whichever path computed them; this
+is what lets the fast path be proven equal to the cores rather than merely close.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from dorl_runtime.epos.costs import GlobalCost, objective
+from dorl_runtime.epos.plans import PlanSet
+
+
+class TieBreaker:
+    """What a decision needs from an agent's generator: n uniform doubles in [0, 1)."""
+
+    def random(self, n: int) -> np.ndarray: ...  # pragma: no cover - protocol
+
+
+def reservoir_argmin(values: np.ndarray, rng) -> int:
+    """I-EPOS's argmin: scan in order, keep the first minimum, and on the r-th tie with the
+    current minimum draw u and switch to it when u ≤ 1/(r+1) (uniform among ties).
+
+    Draws happen for ties with *every* running minimum, also ones later beaten, exactly as in the
+    reference scan, so the generator's stream stays in step with it. Non-finite values never tie.
+    """
+    v = np.where(np.isnan(values), np.inf, values)
+    if not np.isfinite(v).any():
+        raise ValueError("no candidate has a finite cost")
+    runmin = np.minimum.accumulate(v)
+    events = np.flatnonzero((v[1:] == runmin[:-1]) & np.isfinite(v[1:])) + 1
+    best = float(runmin[-1])
+    first = int(np.argmax(v == best))
+    if events.size == 0:
+        return first
+    u = rng.random(events.size)
+    at_min = v[events] == best
+    ties = events[at_min]
+    if ties.size == 0:
+        return first
+    counts = np.arange(2, ties.size + 2, dtype=np.float64)
+    take = np.flatnonzero(u[at_min] <= 1.0 / counts)
+    return int(ties[take[-1]]) if take.size else first
+
+
+def reservoir_argmin_rows(values: np.ndarray, rngs: Sequence) -> np.ndarray:
+    """`reservoir_argmin` per row; rows without ties skip the generator entirely."""
+    v = np.where(np.isnan(values), np.inf, values)
+    runmin = np.minimum.accumulate(v, axis=1)
+    tied = ((v[:, 1:] == runmin[:, :-1]) & np.isfinite(v[:, 1:])).any(axis=1)
+    out = np.argmin(v, axis=1)
+    for b in np.flatnonzero(tied):
+        out[b] = reservoir_argmin(values[b], rngs[b])
+    if not np.isfinite(runmin[:, -1]).all():
+        raise ValueError("no candidate has a finite cost")
+    return out
+
+
+def combination_bits(k: int) -> np.ndarray:
+    """(2^k, k) bools: combination i takes child j's new response when bit j of i is set."""
+    i = np.arange(1 << k)
+    return ((i[:, None] >> np.arange(k)[None, :]) & 1).astype(bool)
+
+
+def score_combinations(
+    model: GlobalCost,
+    others: np.ndarray,  # (B, D): G_prev minus the children's previous responses
+    prev: np.ndarray,  # (B, k, D)
+    new: np.ndarray,  # (B, k, D)
+    others_d: np.ndarray,  # (B,) the same for the local-cost sum ...
+    others_q: np.ndarray,  # (B,) ... and the sum of squares
+    prev_d: np.ndarray, new_d: np.ndarray, prev_q: np.ndarray, new_q: np.ndarray,  # (B, k)
+    n: np.ndarray, alpha: np.ndarray, beta: np.ndarray,  # (B,)
+) -> np.ndarray:
+    """Objective of each of the 2^k accept/keep combinations of the children: (B, 2^k)."""
+    k = prev.shape[1]
+    bits = combination_bits(k)  # (C, k)
+    combo = np.zeros((others.shape[0], bits.shape[0], others.shape[1]))
+    combo_d = np.zeros((others.shape[0], bits.shape[0]))
+    combo_q = np.zeros_like(combo_d)
+    for j in range(k):  # children in order, as the reference adds them
+        take = bits[None, :, j]
+        combo += np.where(take[..., None], new[:, None, j, :], prev[:, None, j, :])
+        combo_d += np.where(take, new_d[:, None, j], prev_d[:, None, j])
+        combo_q += np.where(take, new_q[:, None, j], prev_q[:, None, j])
+    x = others[:, None, :] + combo
+    g = model.from_moments(*model.moments(x))
+    return objective(g, others_d[:, None] + combo_d, others_q[:, None] + combo_q,
+                     n[:, None], alpha[:, None], beta[:, None])
+
+
+@dataclass(frozen=True, slots=True)
+class PlanBatch:
+    """Plans of B agents laid out for one batched scoring; padding slots score +inf."""
+
+    dim: int
+    local: np.ndarray  # (B, L) local cost of each plan
+    s1: np.ndarray  # (B, L) Σp
+    s2: np.ndarray  # (B, L) Σp²
+    sw: np.ndarray  # (B, L) Σw·p
+    valid: np.ndarray | None  # (B, L) False on padding; None when nothing is padded
+    flat_idx: np.ndarray | None = None  # (B, L, K) indices into base_ext.ravel(), sparse only
+    val: np.ndarray | None = None  # (B, L, K), None when every value is 1
+    dense: np.ndarray | None = None  # (B, L, D), dense only
+
+    @classmethod
+    def build(cls, plan_sets: Sequence[PlanSet], locals_: Sequence[np.ndarray], model: GlobalCost) -> PlanBatch:
+        b = len(plan_sets)
+        dim = plan_sets[0].dim
+        lmax = max(len(p) for p in plan_sets)
+        padded = any(len(p) != lmax for p in plan_sets)
+        local = np.zeros((b, lmax))
+        s1, s2, sw = np.zeros((b, lmax)), np.zeros((b, lmax)), np.zeros((b, lmax))
+        valid = np.zeros((b, lmax), dtype=bool)
+        for r, (ps, lc) in enumerate(zip(plan_sets, locals_)):
+            c1, c2, cw = ps.constants(model)
+            size = len(ps)
+            local[r, :size], s1[r, :size], s2[r, :size], sw[r, :size] = lc, c1, c2, cw
+            valid[r, :size] = True
+        if all(p.sparse for p in plan_sets):
+            kmax = max(p.idx.shape[1] for p in plan_sets)
+            idx = np.full((b, lmax, kmax), dim, dtype=np.int64)
+            val = np.zeros((b, lmax, kmax))
+            for r, ps in enumerate(plan_sets):
+                idx[r, : len(ps), : ps.idx.shape[1]] = ps.idx
+                val[r, : len(ps), : ps.idx.shape[1]] = ps.val
+            flat = idx + (np.arange(b) * (dim + 1))[:, None, None]
+            unit = all(p.unit for p in plan_sets)
+            return cls(dim, local, s1, s2, sw, valid if padded else None, flat, None if unit else val)
+        if any(p.sparse for p in plan_sets):
+            raise ValueError("a batch must be all sparse or all dense plans")
+        dense = np.zeros((b, lmax, dim))
+        for r, ps in enumerate(plan_sets):
+            dense[r, : len(ps)] = ps.dense
+        return cls(dim, local, s1, s2, sw, valid if padded else None, dense=dense)
+
+    @classmethod
+    def single(cls, ps: PlanSet, local: np.ndarray, model: GlobalCost) -> PlanBatch:
+        """A batch of one, sharing the plan set's arrays (what an agent core uses)."""
+        c1, c2, cw = ps.constants(model)
+        if ps.sparse:
+            return cls(ps.dim, local[None], c1[None], c2[None], cw[None], None,
+                       ps.idx[None], None if ps.unit else ps.val[None])
+        return cls(ps.dim, local[None], c1[None], c2[None], cw[None], None, dense=ps.dense[None])
+
+    def dots(self, base: np.ndarray) -> np.ndarray:
+        """Σ base·p for every plan: (B, L)."""
+        if self.dense is not None:
+            return (self.dense * base[:, None, :]).sum(axis=-1)
+        ext = np.zeros((base.shape[0], self.dim + 1))
+        ext[:, : self.dim] = base
+        gathered = ext.ravel()[self.flat_idx]
+        return gathered.sum(axis=-1) if self.val is None else (gathered * self.val).sum(axis=-1)
+
+
+def score_plans(
+    model: GlobalCost,
+    base: np.ndarray,  # (B, D): G_prev − own_prev − A_prev + A
+    plans: PlanBatch,
+    cur_d: np.ndarray, cur_q: np.ndarray,  # (B,) predicted local-cost sums without the own plan
+    n: np.ndarray, alpha: np.ndarray, beta: np.ndarray,  # (B,)
+) -> np.ndarray:
+    """Objective of each own plan p on x = base + p: (B, L), +inf on padding."""
+    b1, b2, bw = model.moments(base)
+    dots = plans.dots(base)
+    g = model.from_moments(b1[:, None] + plans.s1, b2[:, None] + 2.0 * dots + plans.s2, bw[:, None] + plans.sw)
+    loc = plans.local
+    out = objective(g, cur_d[:, None] + loc, cur_q[:, None] + loc * loc, n[:, None], alpha[:, None], beta[:, None])
+    if plans.valid is not None:
+        out = np.where(plans.valid, out, np.inf)
+    return out
