@@ -1,0 +1,85 @@
+"""The swarm's key layout under `dorl/<swarm>/`.
+
+    dorl/<swarm>/alive/<id>/<incarnation>   liveliness token of one agent process
+    dorl/<swarm>/epos/<to>/<phase>          EPOS messages addressed to agent <to> (up / down)
+    dorl/<swarm>/share/<from>               all-to-all comparison mode: a plan shared with all
+    dorl/<swarm>/ctl                        orchestrator → agents: start a run, stop
+    dorl/<swarm>/report/<id>                agents → orchestrator: views, iterations, results
+
+Point-to-point messages are puts on the receiver's own key, so the router forwards each one to
+exactly one subscriber: a tree iteration costs 2·(U − 1) deliveries, not a broadcast.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ROOT = "dorl"
+_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+PHASES = ("up", "down")
+
+
+def check_name(what: str, value: str) -> str:
+    """Swarm names and agent ids become key chunks: no '/', '*', '$', '#', '?' or spaces."""
+    if not _NAME.match(value):
+        raise ValueError(f"{what} {value!r} must be 1-64 characters of letters, digits, '_' or '-'")
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class Keys:
+    swarm: str
+
+    def __post_init__(self) -> None:
+        check_name("swarm name", self.swarm)
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.swarm}"
+
+    def alive(self, agent: str, incarnation: int) -> str:
+        return f"{self.prefix}/alive/{agent}/{incarnation}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/*/*"
+
+    def epos(self, to: str, phase: str) -> str:
+        return f"{self.prefix}/epos/{to}/{phase}"
+
+    def epos_inbox(self, agent: str) -> str:
+        return f"{self.prefix}/epos/{agent}/*"
+
+    def share(self, agent: str) -> str:
+        return f"{self.prefix}/share/{agent}"
+
+    @property
+    def share_all(self) -> str:
+        return f"{self.prefix}/share/*"
+
+    @property
+    def ctl(self) -> str:
+        return f"{self.prefix}/ctl"
+
+    def report(self, agent: str) -> str:
+        return f"{self.prefix}/report/{agent}"
+
+    @property
+    def report_all(self) -> str:
+        return f"{self.prefix}/report/*"
+
+    def parse_alive(self, key: str) -> tuple[str, int] | None:
+        """(id, incarnation) of a liveliness key, None for anything else."""
+        parts = key.split("/")
+        if len(parts) != 5 or parts[:3] != [ROOT, self.swarm, "alive"]:
+            return None
+        agent, inc = parts[3], parts[4]
+        if not _NAME.match(agent) or not inc.isdigit():
+            return None
+        return agent, int(inc)
+
+    def phase_of(self, key: str) -> str:
+        """The last chunk of an epos key (up/down), or 'other' for metering."""
+        tail = key.rsplit("/", 1)[-1]
+        return tail if tail in PHASES else "other"

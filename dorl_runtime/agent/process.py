@@ -1,0 +1,158 @@
+"""One agent process: one asyncio loop, one Zenoh session, the runtime state machine in between.
+
+Zenoh has no asyncio API and runs its callbacks on its own threads. A callback here does one
+thing: copy the payload to bytes and hand it to the loop with `call_soon_threadsafe`; it never
+calls Zenoh (that can deadlock the session) and never touches agent state. Everything else —
+decoding, EPOS, puts, timers — happens on the loop, one item at a time, so the state machine
+needs no locks, and a bad item is dropped with a counted reason without ending the loop.
+
+The session is opened inside `run_agent` (after any fork) and closed on every path: a session
+left open with a callback subscriber keeps the interpreter from exiting.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import time
+from dataclasses import dataclass
+
+from dorl_runtime.agent.keys import Keys
+from dorl_runtime.agent.runtime import AgentData, AgentRuntime
+from dorl_runtime.agent.zconf import ZenohOptions, open_session
+from dorl_runtime.logs import get_logger
+
+_STOP = object()
+
+
+@dataclass(frozen=True, slots=True)
+class AgentOptions:
+    agent: int
+    swarm: str
+    zenoh: ZenohOptions
+    dataset: str
+    max_plans: int | None = None
+    incarnation: int = 0  # 0: derived from the clock at start, so a restart is always newer
+    epos_timeout_s: float = 1.0
+    sync_resend_s: float = 0.5
+
+
+class ZenohDriver:
+    """Turns the runtime's puts and timers into Zenoh puts and loop timers."""
+
+    def __init__(self, session, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue) -> None:
+        import zenoh
+
+        self._session = session
+        self._loop = loop
+        self._queue = queue
+        self._timers: dict[object, asyncio.TimerHandle] = {}
+        # Block rather than drop when a queue is full: a dropped EPOS message costs a timeout;
+        # express skips batching, which would add up to a batch period per hop.
+        self._cc = zenoh.CongestionControl.BLOCK
+
+    def put(self, key: str, payload: bytes) -> None:
+        self._session.put(key, payload, congestion_control=self._cc, express=True)
+
+    def set_timer(self, token, delay: float) -> None:
+        old = self._timers.pop(token, None)
+        if old is not None:
+            old.cancel()
+        self._timers[token] = self._loop.call_later(delay, self._fire, token)
+
+    def _fire(self, token) -> None:
+        self._timers.pop(token, None)
+        self._queue.put_nowait(("timer", token))
+
+    def cancel_timer(self, token) -> None:
+        handle = self._timers.pop(token, None)
+        if handle is not None:
+            handle.cancel()
+
+    def cancel_all(self) -> None:
+        for h in self._timers.values():
+            h.cancel()
+        self._timers.clear()
+
+
+def _bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, channel: str):
+    """A Zenoh callback that only copies the sample and hands it to the loop."""
+
+    def callback(sample) -> None:
+        try:
+            item = (channel, str(sample.key_expr), bytes(sample.payload.to_bytes()))
+            loop.call_soon_threadsafe(queue.put_nowait, item)
+        except RuntimeError:  # the loop is closed: the process is shutting down
+            pass
+
+    return callback
+
+
+def _liveliness_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
+    import zenoh
+
+    def callback(sample) -> None:
+        try:
+            item = ("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.DELETE)
+            loop.call_soon_threadsafe(queue.put_nowait, item)
+        except RuntimeError:
+            pass
+
+    return callback
+
+
+async def run_agent(opts: AgentOptions, data: AgentData | None = None) -> int:
+    log = get_logger("dorl.agent").bind(agent=opts.agent, swarm=opts.swarm)
+    keys = Keys(opts.swarm)
+    data = data or AgentData.from_dataset(opts.dataset, opts.agent, opts.max_plans)
+    incarnation = opts.incarnation or time.time_ns() // 1000
+    loop = asyncio.get_running_loop()
+    queue: asyncio.Queue = asyncio.Queue()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, queue.put_nowait, _STOP)
+
+    with open_session(opts.zenoh) as session:
+        driver = ZenohDriver(session, loop, queue)
+        rt = AgentRuntime(
+            data, keys, incarnation, put=driver.put, set_timer=driver.set_timer,
+            cancel_timer=driver.cancel_timer, epos_timeout_s=opts.epos_timeout_s,
+            sync_resend_s=opts.sync_resend_s,
+        )
+        declared = []
+        try:
+            declared.append(session.declare_subscriber(keys.epos_inbox(rt.name), _bridge(loop, queue, "epos")))
+            declared.append(session.declare_subscriber(keys.ctl, _bridge(loop, queue, "ctl")))
+            # The token last, after the inbox exists: whoever sees us alive can reach us.
+            declared.append(session.liveliness().declare_token(keys.alive(rt.name, incarnation)))
+            declared.append(session.liveliness().declare_subscriber(
+                keys.alive_all, _liveliness_bridge(loop, queue), history=True))
+            log.info("agent up", incarnation=incarnation, plans=len(data.plans), dim=data.plans.dim)
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(_consume(rt, queue, log))
+        finally:
+            driver.cancel_all()
+            for d in reversed(declared):
+                try:
+                    d.undeclare()
+                except Exception as err:  # the session may already be gone; we are leaving anyway
+                    log.debug("undeclare failed", error=str(err))
+    log.info("agent stopped", rejected=dict(rt.meter.rejected))
+    return 0
+
+
+async def _consume(rt: AgentRuntime, queue: asyncio.Queue, log) -> None:
+    while not rt.stop_requested:
+        item = await queue.get()
+        if item is _STOP:
+            return
+        try:
+            kind = item[0]
+            if kind == "alive":
+                rt.on_liveliness(item[1], item[2])
+            elif kind == "timer":
+                rt.on_timer(item[1])
+            else:
+                rt.on_payload(kind, item[1], item[2])
+        except Exception:  # our own bug on one item: log it loudly, count it, keep serving
+            rt.meter.reject("internal-error")
+            log.exception("internal error while handling an item", kind=item[0])

@@ -1,0 +1,76 @@
+"""`dorl agent`: one drone agent process that joins a swarm through a Zenoh router."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import socket
+
+from dorl_runtime.cli.zenoh_opts import add_auth_options, credentials_from_args, tls_from_args
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("agent", help="Run one agent process (one drone) of a swarm.")
+    p.add_argument(
+        "--id", required=True,
+        help="Agent id: a non-negative integer (its dataset file agent_<id>.plans), or 'auto' "
+        "for the trailing number of the host name (Kubernetes StatefulSet pods: name-0, name-1, ...).",
+    )
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", required=True,
+                   help="Router endpoint, e.g. tcp/router:7447 (repeatable for several routers).")
+    p.add_argument("--swarm", default="default", help="Swarm name: the key prefix dorl/<swarm>/.")
+    p.add_argument("--dataset", required=True, metavar="DIR",
+                   help="I-EPOS dataset folder; the agent reads only its own plans and the target.")
+    p.add_argument("--plans", type=int, default=None, help="Use at most this many plans.")
+    p.add_argument("--incarnation", type=int, default=0,
+                   help="Incarnation number for the liveliness token (default: from the clock).")
+    p.add_argument("--epos-timeout", type=float, default=1.0,
+                   help="Seconds an EPOS wait lasts before the core resends and reports a stall.")
+    add_auth_options(p)
+    p.set_defaults(func=run)
+
+
+def resolve_id(text: str) -> int:
+    from dorl_runtime.cli.main import UserError
+
+    if text == "auto":
+        host = os.environ.get("HOSTNAME") or socket.gethostname()
+        m = re.search(r"(\d+)$", host)
+        if not m:
+            raise UserError(f"--id auto: host name {host!r} does not end in a number")
+        text = m.group(1)
+    if not text.isdigit() or len(text) > 9:
+        raise UserError(f"--id {text!r}: must be a non-negative integer below 10^9 (or 'auto')")
+    return int(text)
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from dorl_runtime.agent.keys import check_name
+    from dorl_runtime.agent.process import AgentOptions, run_agent
+    from dorl_runtime.agent.runtime import AgentData
+    from dorl_runtime.agent.zconf import ZenohOptions
+    from dorl_runtime.cli.main import UserError
+
+    agent = resolve_id(args.id)
+    try:
+        check_name("swarm name", args.swarm)
+        zopts = ZenohOptions(
+            mode="client", connect=tuple(args.connect), lease_ms=args.lease_ms,
+            credentials=credentials_from_args(args), tls=tls_from_args(args),
+        )
+        data = AgentData.from_dataset(args.dataset, agent, args.plans)
+    except (ValueError, OSError) as err:  # DatasetError is a ValueError
+        raise UserError(str(err)) from None
+    opts = AgentOptions(
+        agent=agent, swarm=args.swarm, zenoh=zopts, dataset=args.dataset, max_plans=args.plans,
+        incarnation=args.incarnation, epos_timeout_s=args.epos_timeout,
+    )
+    try:
+        return asyncio.run(run_agent(opts, data))
+    except Exception as err:
+        if type(err).__name__ == "ZError":  # cannot reach the router, or refused by it
+            raise UserError(f"agent {agent}: cannot join the swarm: {err}") from None
+        raise

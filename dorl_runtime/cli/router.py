@@ -1,0 +1,72 @@
+"""`dorl router`: a Zenoh router run through the Python binding."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+from dorl_runtime.cli.zenoh_opts import add_auth_options, credentials_from_args, tls_from_args
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("router", help="Run a Zenoh router for a swarm (agents connect to it).")
+    p.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT",
+        help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default tcp/0.0.0.0:7447).",
+    )
+    p.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT",
+        help="Another router to join (multi-machine swarms; repeatable).",
+    )
+    p.add_argument(
+        "--auth-file", metavar="FILE",
+        help="Dictionary of accepted `user:password` lines; by default the --user/--password pair.",
+    )
+    add_auth_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dorl_runtime.agent.zconf import ZenohOptions, open_session
+    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.logs import get_logger
+
+    log = get_logger("dorl.router")
+    creds = credentials_from_args(args)
+    tmp = None
+    dictionary = args.auth_file
+    if dictionary is not None and not Path(dictionary).is_file():
+        raise UserError(f"--auth-file {dictionary}: no such file")
+    if dictionary is None and creds is not None:
+        tmp = tempfile.TemporaryDirectory(prefix="dorl-router-")
+        dictionary = str(creds.write_dictionary(Path(tmp.name) / "users.txt"))
+    try:
+        opts = ZenohOptions(
+            mode="router", listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
+            connect=tuple(args.connect), lease_ms=args.lease_ms, credentials=creds,
+            dictionary_file=dictionary, tls=tls_from_args(args),
+        )
+    except ValueError as err:
+        raise UserError(str(err)) from None
+
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        with open_session(opts) as session:
+            # One line on stdout says the router is up: orchestrators wait for it.
+            print(f"dorl-router ready zid={session.zid()} listen={','.join(opts.listen)}", flush=True)
+            log.info("router up", zid=str(session.zid()), listen=opts.listen, auth=creds is not None)
+            stop.wait()
+    except Exception as err:  # zenoh.ZError: port taken, bad endpoint, bad TLS files
+        raise UserError(f"router could not start: {err}") from None
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    log.info("router stopped")
+    return 0

@@ -1,0 +1,183 @@
+"""Agents on separate network hosts: one Linux network namespace per agent, one for the router.
+
+Each agent namespace is joined to the router namespace by its own veth pair, on its own /30
+subnet, so every message between two agents really crosses two interfaces (agent → router →
+agent) and each agent's link can be cut (`ip link set down`), slowed or made lossy
+(`tc qdisc ... netem`) on its own. The orchestrator reaches the router through a Unix socket,
+which crosses namespaces and stays off the measured links.
+
+Addresses are 10.213.X.Y inside namespaces this module creates and deletes; nothing is
+reachable from outside them. Needs root and `ip`; `tc netem` needs CONFIG_NET_SCH_NETEM in the
+kernel (`netem_available()` probes it; partitions work without it).
+"""
+
+from __future__ import annotations
+
+import secrets
+import subprocess
+from dataclasses import dataclass, field
+
+_BASE = (10, 213)
+
+
+class NetnsError(RuntimeError):
+    """A namespace operation failed; the message names the command and what it said."""
+
+
+def _ip(args: list[str], netns: str | None = None, stdin: str | None = None, check: bool = True) -> str:
+    argv = ["ip"] + (["-n", netns] if netns else []) + args
+    res = subprocess.run(argv, input=stdin, capture_output=True, text=True, timeout=30)
+    if check and res.returncode != 0:
+        raise NetnsError(f"{' '.join(argv)}: {res.stderr.strip() or res.stdout.strip()}")
+    return res.stdout
+
+
+def _tc(args: list[str], netns: str, check: bool = True) -> subprocess.CompletedProcess:
+    argv = ["tc", "-n", netns] + args
+    res = subprocess.run(argv, capture_output=True, text=True, timeout=30)
+    if check and res.returncode != 0:
+        raise NetnsError(f"{' '.join(argv)}: {res.stderr.strip()}")
+    return res
+
+
+def netns_supported() -> bool:
+    """True when this process may create namespaces and veth pairs (root with iproute2)."""
+    name = f"drprobe{secrets.token_hex(3)}"
+    try:
+        _ip(["netns", "add", name])
+    except (NetnsError, FileNotFoundError, subprocess.TimeoutExpired):
+        return False
+    try:
+        _ip(["link", "add", "p0", "netns", name, "type", "veth", "peer", "name", "p1", "netns", name])
+        return True
+    except NetnsError:
+        return False
+    finally:
+        _ip(["netns", "del", name], check=False)
+
+
+_NETEM: bool | None = None
+
+
+def netem_available() -> bool:
+    """Whether the kernel has the netem qdisc (probed once, on a throw-away namespace)."""
+    global _NETEM
+    if _NETEM is None:
+        name = f"drprobe{secrets.token_hex(3)}"
+        try:
+            _ip(["netns", "add", name])
+            _ip(["link", "add", "p0", "netns", name, "type", "veth", "peer", "name", "p1", "netns", name])
+            _NETEM = _tc(["qdisc", "add", "dev", "p0", "root", "netem", "delay", "1ms"], name, check=False).returncode == 0
+        except (NetnsError, FileNotFoundError):
+            _NETEM = False
+        finally:
+            _ip(["netns", "del", name], check=False)
+    return _NETEM
+
+
+@dataclass(frozen=True, slots=True)
+class Link:
+    agent: int
+    netns: str  # the agent's namespace
+    router_if: str  # veth end in the router namespace
+    agent_addr: str
+    router_addr: str
+
+
+@dataclass
+class Topology:
+    """Router namespace + one namespace and veth link per agent; a context manager."""
+
+    agents: list[int]
+    tag: str = field(default_factory=lambda: secrets.token_hex(2))
+    links: dict[int, Link] = field(default_factory=dict)
+    _created: list[str] = field(default_factory=list)
+
+    @property
+    def router_ns(self) -> str:
+        return f"dr{self.tag}r"
+
+    def agent_ns(self, agent: int) -> str:
+        return f"dr{self.tag}a{agent}"
+
+    @staticmethod
+    def _addresses(slot: int) -> tuple[str, str]:
+        if slot >= 64 * 256:
+            raise NetnsError("at most 16384 agents on one namespace topology")
+        third, fourth = divmod(slot, 64)
+        base = f"{_BASE[0]}.{_BASE[1]}.{third}."
+        return base + str(fourth * 4 + 1), base + str(fourth * 4 + 2)
+
+    def add_agent(self, agent: int) -> Link:
+        slot = len(self.links)
+        ns = self.agent_ns(agent)
+        rif = f"v{self.tag}{agent}"
+        if len(rif) > 15:
+            raise NetnsError(f"interface name {rif} too long (agent ids must be < 10^9)")
+        raddr, aaddr = self._addresses(slot)
+        _ip(["netns", "add", ns])
+        self._created.append(ns)
+        _ip(["link", "add", rif, "netns", self.router_ns, "type", "veth", "peer", "name", "eth0", "netns", ns])
+        _ip(["-batch", "-"], ns, stdin=f"addr add {aaddr}/30 dev eth0\nlink set eth0 up\nlink set lo up\n")
+        _ip(["-batch", "-"], self.router_ns, stdin=f"addr add {raddr}/30 dev {rif}\nlink set {rif} up\n")
+        link = Link(agent, ns, rif, aaddr, raddr)
+        self.links[agent] = link
+        return link
+
+    def __enter__(self) -> "Topology":
+        try:
+            _ip(["netns", "add", self.router_ns])
+            self._created.append(self.router_ns)
+            _ip(["link", "set", "lo", "up"], self.router_ns)
+            for a in self.agents:
+                self.add_agent(a)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        # Deleting a namespace deletes the veth ends in it; processes must be gone first.
+        for ns in reversed(self._created):
+            _ip(["netns", "del", ns], check=False)
+        self._created.clear()
+
+    # --- faults ---------------------------------------------------------------------------------
+
+    def partition(self, agent: int) -> None:
+        """Cut the agent's link: both ends down, nothing passes in either direction."""
+        link = self.links[agent]
+        _ip(["link", "set", link.router_if, "down"], self.router_ns)
+        _ip(["link", "set", "eth0", "down"], link.netns)
+
+    def heal(self, agent: int) -> None:
+        link = self.links[agent]
+        _ip(["link", "set", link.router_if, "up"], self.router_ns)
+        _ip(["link", "set", "eth0", "up"], link.netns)
+
+    def shape(self, agent: int, delay_ms: float = 0.0, loss_pct: float = 0.0) -> None:
+        """netem on both ends of the link: +delay_ms each way, loss_pct % of frames each way."""
+        if not netem_available():
+            raise NetnsError(
+                "tc netem is not available in this kernel (CONFIG_NET_SCH_NETEM is off); "
+                "delay and loss faults need it — partitions, kills and freezes do not"
+            )
+        link = self.links[agent]
+        spec = ["netem", "delay", f"{delay_ms}ms", "loss", f"{loss_pct}%"]
+        _tc(["qdisc", "replace", "dev", link.router_if, "root", *spec], self.router_ns)
+        _tc(["qdisc", "replace", "dev", "eth0", "root", *spec], link.netns)
+
+    def unshape(self, agent: int) -> None:
+        link = self.links[agent]
+        _tc(["qdisc", "del", "dev", link.router_if, "root"], self.router_ns, check=False)
+        _tc(["qdisc", "del", "dev", "eth0", "root"], link.netns, check=False)
+
+    def link_bytes(self) -> dict[int, tuple[int, int]]:
+        """{agent: (bytes router → agent, bytes agent → router)} from the router-side veths."""
+        from dorl_runtime.swarm.wirebytes import iface_bytes
+
+        by_if = iface_bytes([l.router_if for l in self.links.values()], self.router_ns)
+        return {a: by_if[l.router_if] for a, l in self.links.items() if l.router_if in by_if}

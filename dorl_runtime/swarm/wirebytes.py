@@ -1,0 +1,88 @@
+"""Bytes that really crossed the network, read from the kernel.
+
+Two sources, both without touching the traffic:
+
+- TCP socket counters (`ss -tinH`): for every established socket on the router's port, the
+  kernel's `bytes_acked` (router → agent) and `bytes_received` (agent → router). These include
+  Zenoh's framing, keep-alives and liveliness, but not TCP/IP headers.
+- Interface counters (`/sys/class/net/IF/statistics/{tx,rx}_bytes`) of the veth links when
+  agents live in network namespaces: every byte of every frame, headers included.
+
+A socket disappears when its agent dies, so `TcpMeter` polls and keeps the last value it saw of
+every socket: the run's total is the sum of (last − first) over all sockets that ever existed.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from dataclasses import dataclass, field
+
+_PEER = re.compile(r"^\s*\d+\s+\d+\s+(\S+)\s+(\S+)")
+_COUNTER = re.compile(r"\b(bytes_acked|bytes_received):(\d+)")
+
+
+def parse_ss(text: str) -> dict[str, tuple[int, int]]:
+    """{peer address: (bytes sent and acked, bytes received)} from `ss -tinH` output."""
+    out: dict[str, tuple[int, int]] = {}
+    peer = None
+    for line in text.splitlines():
+        m = _PEER.match(line)
+        if m and not line.startswith(("\t", " \t")) and ":" in m.group(2):
+            peer = m.group(2)
+            out.setdefault(peer, (0, 0))
+        counters = dict((k, int(v)) for k, v in _COUNTER.findall(line))
+        if peer is not None and counters:
+            sent, recv = out[peer]
+            out[peer] = (counters.get("bytes_acked", sent), counters.get("bytes_received", recv))
+    return out
+
+
+def _in_ns(argv: list[str], netns: str | None) -> list[str]:
+    return ["ip", "netns", "exec", netns, *argv] if netns else argv
+
+
+def tcp_sockets(port: int, netns: str | None = None) -> dict[str, tuple[int, int]]:
+    res = subprocess.run(
+        _in_ns(["ss", "-tinH", "state", "established", f"( sport = :{port} )"], netns),
+        capture_output=True, text=True, timeout=10,
+    )
+    return parse_ss(res.stdout) if res.returncode == 0 else {}
+
+
+@dataclass
+class TcpMeter:
+    """Polls the router's sockets; `total()` is (bytes to agents, bytes from agents)."""
+
+    port: int
+    netns: str | None = None
+    first: dict[str, tuple[int, int]] = field(default_factory=dict)
+    last: dict[str, tuple[int, int]] = field(default_factory=dict)
+
+    def start(self) -> None:
+        self.first = tcp_sockets(self.port, self.netns)
+        self.last = dict(self.first)
+
+    def poll(self) -> None:
+        for peer, value in tcp_sockets(self.port, self.netns).items():
+            self.first.setdefault(peer, (0, 0))  # a socket born during the run starts at 0
+            self.last[peer] = value
+
+    def total(self) -> tuple[int, int]:
+        sent = sum(self.last[p][0] - self.first.get(p, (0, 0))[0] for p in self.last)
+        recv = sum(self.last[p][1] - self.first.get(p, (0, 0))[1] for p in self.last)
+        return sent, recv
+
+
+def iface_bytes(names: list[str], netns: str | None = None) -> dict[str, tuple[int, int]]:
+    """{interface: (tx_bytes, rx_bytes)} of interfaces in one namespace."""
+    if not names:
+        return {}
+    paths = []
+    for n in names:
+        paths += [f"/sys/class/net/{n}/statistics/tx_bytes", f"/sys/class/net/{n}/statistics/rx_bytes"]
+    res = subprocess.run(_in_ns(["cat", *paths], netns), capture_output=True, text=True, timeout=10)
+    values = [int(v) for v in res.stdout.split()]
+    if len(values) != 2 * len(names):
+        return {}
+    return {n: (values[2 * i], values[2 * i + 1]) for i, n in enumerate(names)}
