@@ -1,13 +1,7 @@
 """EPOS cost functions, as I-EPOS defines them (package `func` and `PlanSelectionOptimizationFunction`).
 
-Two forms of every global cost:
-- the direct functions (`rmse(x, g)`, `var(x)`, ...) — the definitions, used for reporting;
-- `GlobalCost`, which evaluates the same function from three moments of the candidate response
-  x — Σx, Σx² and Σw·x for one goal-derived vector w. Moments add up, so an agent can score all of
-  its plans on x = base + p from the moments of `base` plus per-plan constants and one dot product
-  per plan: with sparse 0/1 plans that is a gather over the plan's few ones instead of a pass over
-  every dimension. For integer-valued responses (drone plans, count targets) the moments are exact.
-
+The plain functions (`rmse(x, g)`, `var(x)`, ...) are the definitions; `GlobalCost` is what agents
+decide with: the same functions in the reference's arithmetic, and a moment form for sparse plans.
 Statistics are population ones (divide by n), as in the reference's `Vector`.
 """
 
@@ -140,39 +134,93 @@ def objective(g, dsum, dsq, n, alpha, beta):
     return np.where((np.asarray(alpha) > 0) | (np.asarray(beta) > 0), combined, g)
 
 
-# --- moment form --------------------------------------------------------------------------------
+# --- the forms agents decide with ----------------------------------------------------------------
+
+
+def seq_sum(a: np.ndarray) -> np.ndarray:
+    """Left-to-right sum over the last axis, as a Java for-loop adds (numpy's sum is pairwise)."""
+    return np.cumsum(a, axis=-1)[..., -1]
+
+
+def _java_var(x: np.ndarray) -> np.ndarray:
+    mean = seq_sum(x) / x.shape[-1]
+    c = x - mean[..., None]
+    return seq_sum(c * c) / x.shape[-1]
 
 
 @dataclass(frozen=True, slots=True)
 class GlobalCost:
-    """One global cost against one goal, evaluated from moments (Σx, Σx², Σw·x).
+    """One global cost against one goal, in two exact-to-the-bit evaluation forms.
 
-    `w` is the goal-derived weight vector (None for `var`). `moments` and `from_moments` work on
-    any leading batch shape and reduce the last axis only, so a row's result never depends on what
-    else is in the batch (the cores and the fast path must agree to the last bit).
+    `direct(x)` computes the cost of dense responses in the reference's operation order
+    (left-to-right sums, the same subtractions and scalings), so where I-EPOS sees an exact tie
+    so do we, and the tie-break draws stay in step. `from_moments(Σx, Σx², Σw·x)` serves sparse
+    integer plans: moments add up, so all plans are scored from the base's moments, per-plan
+    constants and one gather per plan; with integer responses the moments are exact.
+
+    Both work on any leading batch shape and reduce the last axis only, so a row's result never
+    depends on the rest of the batch (the cores and the fast path agree to the last bit).
     """
 
     name: str
     dim: int
-    w: np.ndarray | None
-    ww: float  # Σw² (or ‖g‖² for sqr/rmse)
+    goal: np.ndarray | None
+    w: np.ndarray | None  # goal-derived weights for the moment form (None for var)
+    ww: float  # Σw²
     w_sum: float  # Σw
     goal_std: float
+    goal_mean: float
+    goal_centred: np.ndarray | None  # g − mean(g), as the reference subtracts it
+    goal_unit: np.ndarray | None  # g / (‖g‖ + 1e-10)
 
     @classmethod
     def build(cls, name: str, goal: np.ndarray | None, dim: int) -> GlobalCost:
         check_global_cost(name, goal, dim)
         if name == "var":
-            return cls(name, dim, None, 0.0, 0.0, 0.0)
-        g = np.asarray(goal, dtype=np.float64)
+            return cls(name, dim, None, None, 0.0, 0.0, 0.0, 0.0, None, None)
+        g = np.array(goal, dtype=np.float64)
+        g_mean = float(seq_sum(g) / dim)
+        g_std = float(np.sqrt(_java_var(g)))
+        centred = g - g_mean
+        unit = g / (np.sqrt(seq_sum(g * g)) + _EPS)
         if name in ("rmse", "sqr"):
             w = g.copy()
         elif name in ("epos-rmse", "xcorr"):
-            w = g - g.mean()
+            w = centred.copy()
         else:  # rss
-            w = unit_length(g)
-        w.setflags(write=False)
-        return cls(name, dim, w, float(np.sum(w * w)), float(np.sum(w)), float(g.std()))
+            w = unit.copy()
+        for a in (g, centred, unit, w):
+            a.setflags(write=False)
+        return cls(name, dim, g, w, float(np.sum(w * w)), float(np.sum(w)), g_std, g_mean, centred, unit)
+
+    # --- direct, reference order ----------------------------------------------------------------
+
+    def direct(self, x: np.ndarray):
+        x = np.asarray(x, dtype=np.float64)
+        n = float(self.dim)
+        name = self.name
+        if name == "var":
+            return _java_var(x)
+        if name in ("rmse", "sqr"):
+            d = x - self.goal
+            sq = seq_sum(d * d)
+            return sq if name == "sqr" else np.sqrt(sq / n)
+        if name == "rss":
+            norm = np.sqrt(seq_sum(x * x))
+            d = x / (norm[..., None] + _EPS) - self.goal_unit
+            return seq_sum(d * d)
+        mean = seq_sum(x) / n
+        std = np.sqrt(_java_var(x))
+        if name == "xcorr":
+            total = seq_sum((x - mean[..., None]) * self.goal_centred)
+            return -1.0 * (total / (n * self.goal_std * std + _EPS))
+        scaled = self.goal_centred * (std / (self.goal_std + _EPS))[..., None] + mean[..., None]
+        d = scaled - x  # epos-rmse
+        return np.sqrt(seq_sum(d * d) / n)
+
+    __call__ = direct
+
+    # --- moments, sparse plans --------------------------------------------------------------------
 
     def moments(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         s1 = x.sum(axis=-1)
@@ -200,6 +248,3 @@ class GlobalCost:
         a = std / (self.goal_std + _EPS)  # epos-rmse: ‖a·(g − ḡ) − (x − x̄)‖² expanded
         sq = a * a * self.ww - 2.0 * a * dot_centred + d * variance
         return np.sqrt(np.maximum(sq, 0.0) / d)
-
-    def __call__(self, x: np.ndarray):
-        return self.from_moments(*self.moments(np.asarray(x, dtype=np.float64)))

@@ -38,9 +38,15 @@ class EposDataset:
     def dim(self) -> int:
         return int(self.values[0].shape[1])
 
-    def problem(self) -> EposProblem:
-        """Plans as sparse sets where they are integer-valued and mostly zero, else dense."""
-        plans = tuple(PlanSet.from_dense_auto(v, c) for v, c in zip(self.values, self.costs))
+    def problem(self, *, sparse: bool = False) -> EposProblem:
+        """The agents' plans as an EPOS problem.
+
+        Dense by default: costs are then computed in the reference's arithmetic, so exact ties —
+        and with them the seeded tie-breaks — fall as in I-EPOS. `sparse=True` stores plans that
+        are integer-valued and mostly zero sparsely (faster; ties can differ in the last bit).
+        """
+        make = PlanSet.from_dense_auto if sparse else PlanSet.from_dense
+        plans = tuple(make(v, c) for v, c in zip(self.values, self.costs))
         return EposProblem(plans=plans, goal=self.target, ids=self.ids)
 
 

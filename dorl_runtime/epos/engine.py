@@ -181,13 +181,13 @@ class CoreEngine:
 
     def _result(self, wall: float) -> EposResult:
         res = EposResult(engine="cores", messages=self.stats.sent, bytes=self.stats.bytes, wall_s=wall)
-        goal = self.problem.goal
+        model = self.problem.model(self.config)
         last: dict[int, int] = {}
         for it in sorted(self._responses):
             g = self._responses[it]
             last.update(self._selected.get(it, {}))
             chosen = [last.get(aid, -1) for aid in self.problem.ids]
-            res.record(self.config, goal, g.response, g.dsum, g.dsq, g.agents, chosen)
+            res.record(model, g.response, g.dsum, g.dsq, g.agents, chosen)
         return res
 
 

@@ -88,8 +88,7 @@ def score_combinations(
         combo += np.where(take[..., None], new[:, None, j, :], prev[:, None, j, :])
         combo_d += np.where(take, new_d[:, None, j], prev_d[:, None, j])
         combo_q += np.where(take, new_q[:, None, j], prev_q[:, None, j])
-    x = others[:, None, :] + combo
-    g = model.from_moments(*model.moments(x))
+    g = model.direct(others[:, None, :] + combo)
     return objective(g, others_d[:, None] + combo_d, others_q[:, None] + combo_q,
                      n[:, None], alpha[:, None], beta[:, None])
 
@@ -148,10 +147,30 @@ class PlanBatch:
                        ps.idx[None], None if ps.unit else ps.val[None])
         return cls(ps.dim, local[None], c1[None], c2[None], cw[None], None, dense=ps.dense[None])
 
-    def dots(self, base: np.ndarray) -> np.ndarray:
-        """Σ base·p for every plan: (B, L)."""
+    def add_selected(self, target: np.ndarray, sel: np.ndarray, sign: float = 1.0) -> None:
+        """target[b] += sign·(plan sel[b] of agent b), in place; rows with sel < 0 are left alone."""
+        rows = np.flatnonzero(sel >= 0)
+        if rows.size == 0:
+            return
         if self.dense is not None:
-            return (self.dense * base[:, None, :]).sum(axis=-1)
+            chosen = self.dense[rows, sel[rows]]
+            if sign > 0:
+                target[rows] += chosen
+            else:
+                target[rows] -= chosen
+            return
+        ext = np.zeros((target.shape[0], self.dim + 1))
+        ext[:, : self.dim] = target
+        flat = self.flat_idx[rows, sel[rows]]
+        val = 1.0 if self.val is None else self.val[rows, sel[rows]]
+        if sign > 0:
+            ext.ravel()[flat] += val
+        else:
+            ext.ravel()[flat] -= val
+        target[:] = ext[:, : self.dim]
+
+    def dots(self, base: np.ndarray) -> np.ndarray:
+        """Σ base·p for every sparse plan: (B, L)."""
         ext = np.zeros((base.shape[0], self.dim + 1))
         ext[:, : self.dim] = base
         gathered = ext.ravel()[self.flat_idx]
@@ -165,10 +184,17 @@ def score_plans(
     cur_d: np.ndarray, cur_q: np.ndarray,  # (B,) predicted local-cost sums without the own plan
     n: np.ndarray, alpha: np.ndarray, beta: np.ndarray,  # (B,)
 ) -> np.ndarray:
-    """Objective of each own plan p on x = base + p: (B, L), +inf on padding."""
-    b1, b2, bw = model.moments(base)
-    dots = plans.dots(base)
-    g = model.from_moments(b1[:, None] + plans.s1, b2[:, None] + 2.0 * dots + plans.s2, bw[:, None] + plans.sw)
+    """Objective of each own plan p on x = base + p: (B, L), +inf on padding.
+
+    Dense plans are scored on the full responses in the reference's arithmetic; sparse ones from
+    moments (exact for their integer values), touching only each plan's non-zeros.
+    """
+    if plans.dense is not None:
+        g = model.direct(base[:, None, :] + plans.dense)
+    else:
+        b1, b2, bw = model.moments(base)
+        dots = plans.dots(base)
+        g = model.from_moments(b1[:, None] + plans.s1, b2[:, None] + 2.0 * dots + plans.s2, bw[:, None] + plans.sw)
     loc = plans.local
     out = objective(g, cur_d[:, None] + loc, cur_q[:, None] + loc * loc, n[:, None], alpha[:, None], beta[:, None])
     if plans.valid is not None:

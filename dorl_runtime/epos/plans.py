@@ -121,7 +121,7 @@ class PlanSet:
         if hit is not None and hit[0] is model:
             return hit[1]
         if self.dense is not None:
-            consts = model.moments(self.dense)
+            consts = model.moments(self.dense)  # unused by the dense scoring, kept for uniformity
         else:
             w = np.zeros(self.dim + 1)
             if model.w is not None:

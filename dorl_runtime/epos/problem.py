@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dorl_runtime.epos.costs import GLOBAL_COSTS, LOCAL_COSTS, GlobalCost, global_cost, local_cost_sum
+from dorl_runtime.epos.costs import GLOBAL_COSTS, LOCAL_COSTS, GlobalCost, local_cost_sum
 from dorl_runtime.epos.plans import PlanSet
 
 
@@ -119,9 +119,9 @@ class EposResult:
     def final(self) -> tuple[int, ...]:
         return self.selected[-1]
 
-    def record(self, config: EposConfig, goal, response: np.ndarray, dsum: float, dsq: float, n: int,
+    def record(self, model: GlobalCost, response: np.ndarray, dsum: float, dsq: float, n: int,
                selected: Sequence[int]) -> None:
-        self.global_cost.append(global_cost(config.global_cost, response, goal))
+        self.global_cost.append(float(model.direct(response)))
         local, unfair = local_cost_sum(dsum, dsq, n)
         self.local_cost.append(local)
         self.unfairness.append(unfair)
