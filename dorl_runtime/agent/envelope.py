@@ -73,7 +73,7 @@ def open_envelope(payload: bytes, swarm: str, max_payload: int = MAX_PAYLOAD) ->
     try:
         obj = msgpack.unpackb(
             payload, raw=False, use_list=True, strict_map_key=True,
-            max_buffer_size=max_payload, max_str_len=1024, max_array_len=64, max_map_len=64,
+            max_bin_len=max_payload, max_str_len=1024, max_array_len=64, max_map_len=64,
         )
     except Exception as err:  # msgpack raises many types on garbage; all mean the same here
         raise Rejected("not-msgpack", type(err).__name__) from None

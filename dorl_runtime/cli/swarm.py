@@ -1,0 +1,107 @@
+"""`dorl swarm up`: a router and N agent processes on this machine, R EPOS runs, faults, cost."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_epos_options(p: argparse.ArgumentParser) -> None:
+    """The options of `dorl epos run`, with the same names and defaults."""
+    g = p.add_argument_group("EPOS (as `dorl epos run`)")
+    g.add_argument("--global-cost", default="rmse", help="rmse (default), var, epos-rmse, rss, xcorr or sqr.")
+    g.add_argument("--local-cost", default="disc", help="disc (default), index or pref.")
+    g.add_argument("--alpha", type=float, default=0.0, help="Weight of unfairness in [0, 1].")
+    g.add_argument("--beta", type=float, default=0.0, help="Weight of the local cost in [0, 1].")
+    g.add_argument("--iterations", type=int, default=40, help="EPOS iterations per run (default 40).")
+    g.add_argument("--children", type=int, default=2, help="Children per tree node (default 2).")
+    g.add_argument("--plans", type=int, default=None, help="Use at most this many plans per agent.")
+    g.add_argument("--seed", type=int, default=0, help="Master seed of the agents' tie-breaking.")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("swarm", help="Run a whole swarm on this machine: router, agents, runs, faults.")
+    ssub = p.add_subparsers(dest="swarm_command", required=True, metavar="ACTION")
+    up = ssub.add_parser("up", help="Start a router and N agents, run EPOS R times, report, stop.")
+    up.add_argument("--agents", type=int, default=None,
+                    help="Number of agent processes (default: one per agent file of the dataset).")
+    src = up.add_mutually_exclusive_group(required=True)
+    src.add_argument("--dataset", metavar="DIR", help="I-EPOS dataset folder (agent_<i>.plans, *.target).")
+    src.add_argument("--scenario", metavar="FILE",
+                     help="Scenario configuration: the drones' plans of its first period become the dataset.")
+    up.add_argument("--runs", type=int, default=1, help="EPOS runs to trigger (default 1).")
+    up.add_argument("--faults", metavar="PLAN", help="Fault plan (TOML) to apply during the runs.")
+    up.add_argument("--netns", action="store_true",
+                    help="Put every agent on its own network namespace (implied by network faults).")
+    up.add_argument("--all-to-all", action="store_true",
+                    help="Comparison mode: every agent shares its plan with every other, no tree.")
+    up.add_argument("--lease-ms", type=int, default=1000, help="Zenoh lease on every link (default 1000).")
+    up.add_argument("--epos-timeout", type=float, default=1.0,
+                    help="Seconds an EPOS wait lasts before a resend (default 1).")
+    up.add_argument("--run-timeout", type=float, default=120.0, help="Bound on one run, seconds.")
+    up.add_argument("--log-dir", metavar="DIR", help="Keep the router's and agents' logs here.")
+    up.add_argument("--json", action="store_true", help="Print one JSON object with every run's report.")
+    add_epos_options(up)
+    up.set_defaults(func=run_up)
+
+
+def _agents_of(dataset: str, n: int | None) -> list[int]:
+    from pathlib import Path
+
+    from dorl_runtime.cli.main import UserError
+
+    folder = Path(dataset)
+    if not folder.is_dir():
+        raise UserError(f"--dataset {dataset}: not a folder")
+    ids = sorted(int(p.name[6:-6]) for p in folder.glob("agent_*.plans") if p.name[6:-6].isdigit())
+    if not ids:
+        raise UserError(f"--dataset {dataset}: no agent_<i>.plans files")
+    if n is not None:
+        if not 1 <= n <= len(ids):
+            raise UserError(f"--agents {n}: the dataset has {len(ids)} agents")
+        ids = ids[:n]
+    return ids
+
+
+def run_up(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.epos.problem import EposConfig
+    from dorl_runtime.swarm.faults import FaultPlanError, load_plan
+    from dorl_runtime.swarm.orchestrator import SwarmError, SwarmSpec, swarm_up
+    from dorl_runtime.swarm.report import render_text
+
+    if args.runs < 1:
+        raise UserError(f"--runs {args.runs}: must be >= 1")
+    if args.scenario:
+        from dorl_runtime.swarm.scenario import dataset_from_scenario
+
+        dataset = dataset_from_scenario(args.scenario)
+    else:
+        dataset = args.dataset
+    agents = _agents_of(dataset, args.agents)
+    try:
+        epos = EposConfig(
+            global_cost=args.global_cost, local_cost=args.local_cost, alpha=args.alpha, beta=args.beta,
+            iterations=args.iterations, children=args.children, seed=args.seed, timeout=args.epos_timeout,
+        )
+        plan = load_plan(args.faults, agents) if args.faults else None
+    except (ValueError, FaultPlanError) as err:
+        raise UserError(str(err)) from None
+    spec = SwarmSpec(
+        dataset=dataset, agents=agents, epos=epos, max_plans=args.plans, faults=plan,
+        netns=args.netns, mode="all-to-all" if args.all_to_all else "tree", lease_ms=args.lease_ms,
+        epos_timeout_s=args.epos_timeout, run_timeout_s=args.run_timeout, log_dir=args.log_dir,
+    )
+    try:
+        reports = asyncio.run(swarm_up(spec, args.runs))
+    except SwarmError as err:
+        raise UserError(str(err)) from None
+    if args.json:
+        print(json.dumps({"swarm": spec.swarm, "agents": len(agents), "mode": spec.mode,
+                          "runs": [r.to_json() for r in reports]}))
+    else:
+        render_text(reports, spec, sys.stdout)
+    return 0 if all(r.completed for r in reports) else 1
