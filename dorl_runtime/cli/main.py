@@ -31,6 +31,10 @@ def build_parser() -> argparse.ArgumentParser:
         epos_cmd = None
     if epos_cmd is not None:
         epos_cmd.register(sub)
+    from dorl_runtime.cli import agent as agent_cmd, router as router_cmd, swarm as swarm_cmd
+
+    for module in (router_cmd, agent_cmd, swarm_cmd):
+        module.register(sub)
     return parser
 
 
