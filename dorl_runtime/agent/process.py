@@ -122,6 +122,7 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None) -> int:
         try:
             declared.append(session.declare_subscriber(keys.epos_inbox(rt.name), _bridge(loop, queue, "epos")))
             declared.append(session.declare_subscriber(keys.ctl, _bridge(loop, queue, "ctl")))
+            declared.append(session.declare_subscriber(keys.share_all, _bridge(loop, queue, "share")))
             # The token last, after the inbox exists: whoever sees us alive can reach us.
             declared.append(session.liveliness().declare_token(keys.alive(rt.name, incarnation)))
             declared.append(session.liveliness().declare_subscriber(

@@ -143,6 +143,7 @@ class AgentRuntime:
         self.membership = Membership()
         self.meter = Meter()
         self.state: RunState | None = None
+        self.a2a = None  # the all-to-all comparison run, when that mode is on
         self._held: list[Envelope] = []
         self._timers: set = set()
         self.stop_requested = False
@@ -179,6 +180,10 @@ class AgentRuntime:
     def on_timer(self, token) -> None:
         self._timers.discard(token)
         kind = token[0]
+        if kind == "share":
+            if self.a2a is not None and self.a2a.st.run == token[1]:
+                self.a2a.on_timer(token[2])
+            return
         st = self.state
         if st is None or token[1] != st.run or st.finished:
             return
@@ -196,6 +201,14 @@ class AgentRuntime:
             if env.kind is not Kind.CTL or env.sender != CTL_SENDER:
                 raise Rejected("bad-kind", f"{env.kind.name} from {env.sender} on ctl")
             self._on_ctl(env)
+            return
+        if channel == "share":
+            if env.kind is not Kind.SHARE:
+                raise Rejected("bad-kind", f"{env.kind.name} on share")
+            if self.a2a is None or env.run > self.a2a.st.run:
+                self._hold(env)
+            else:
+                self.a2a.on_share(env)
             return
         if channel != "epos" or env.kind not in (Kind.EPOS, Kind.VIEW):
             raise Rejected("bad-kind", f"{env.kind.name} on {channel}")
@@ -244,6 +257,9 @@ class AgentRuntime:
         held, self._held = self._held, []
         for env in held:
             try:
+                if env.kind is Kind.SHARE:
+                    self._dispatch("share", self.keys.share(env.sender), env)
+                    continue
                 self._dispatch("epos", self.keys.epos(self.name, _phase_of_env(env)), env)
             except Rejected as rej:
                 self.reject(rej.reason, rej.detail)
@@ -259,13 +275,19 @@ class AgentRuntime:
             self.report({"ev": "view", "members": len(self.membership), "digest": self.membership.digest})
         elif cmd == "run":
             body = unpack_map(env.body, {"cmd": str, "run": int, "epos": dict})
-            self.start_run(body["run"], epos_config_from_map(body["epos"]))
+            config = epos_config_from_map(body["epos"])
+            if body.get("mode") == "all-to-all":
+                self.start_all_to_all(body["run"], config)
+            else:
+                self.start_run(body["run"], config)
         else:
             raise Rejected("bad-body", f"unknown command {cmd[:20]!r}")
 
     def start_run(self, run: int, config: EposConfig) -> None:
-        if self.state is not None and run <= self.state.run:
-            raise Rejected("stale-run", f"run command {run} after {self.state.run}")
+        last = max(self.state.run if self.state else -1, self.a2a.st.run if self.a2a else -1)
+        if run <= last:
+            raise Rejected("stale-run", f"run command {run} after {last}")
+        self.a2a = None
         for token in list(self._timers):
             self._cancel_timer(token)
         self._timers.clear()
@@ -286,6 +308,22 @@ class AgentRuntime:
         self.state = st
         self.report({"ev": "started", "run": run, "members": len(members), "digest": view.digest})
         self._apply(st, core.handle(Start(self.clock())))
+        self._replay()
+
+    def start_all_to_all(self, run: int, config: EposConfig) -> None:
+        from dorl_runtime.agent.alltoall import AllToAll
+
+        last = max(self.state.run if self.state else -1, self.a2a.st.run if self.a2a else -1)
+        if run <= last:
+            raise Rejected("stale-run", f"run command {run} after {last}")
+        for token in list(self._timers):
+            self._cancel_timer(token)
+        self._timers.clear()
+        self.state = None
+        self.meter.reset()
+        self.a2a = AllToAll(self, run, config)
+        self.report({"ev": "started", "run": run, "members": len(self.a2a.st.members), "mode": "all-to-all"})
+        self.a2a.start()
         self._replay()
 
     # --- view agreement -------------------------------------------------------------------------

@@ -1,0 +1,292 @@
+"""Sans-I/O pieces of the agent runtime: membership, envelopes, fault plans, counters, and the
+view agreement of several runtimes joined by an in-memory bus (no network, no clock)."""
+
+from __future__ import annotations
+
+import itertools
+import random
+
+import msgpack
+import numpy as np
+import pytest
+
+from dorl_runtime.agent.envelope import Envelope, Kind, Rejected, open_envelope, pack_map
+from dorl_runtime.agent.keys import Keys
+from dorl_runtime.agent.membership import Membership, digest
+from dorl_runtime.agent.runtime import AgentData, AgentRuntime, CTL_SENDER
+from dorl_runtime.epos.dataset import read_dataset
+from dorl_runtime.epos.engine import run_cores
+from dorl_runtime.epos.problem import EposConfig
+from dorl_runtime.swarm.faults import FaultPlanError, parse_plan
+from dorl_runtime.swarm.synthetic import write_dataset
+from dorl_runtime.swarm.wirebytes import parse_ss
+
+# --- membership ---------------------------------------------------------------------------------
+
+
+def test_repeated_and_stale_deletes_are_no_ops():
+    m = Membership()
+    assert m.put("3", 10)
+    assert not m.put("3", 10)  # the history replay of a token we already know
+    assert m.put("3", 11)  # a restarted process: newer incarnation replaces the old
+    assert not m.delete("3", 10)  # the old incarnation's late DELETE must not remove the new one
+    assert "3" in m
+    assert m.delete("3", 11)
+    assert not m.delete("3", 11)  # Zenoh can repeat a DELETE
+    assert "3" not in m and m.duplicate_deletes == 2
+
+
+def test_digest_is_order_free_and_numeric():
+    assert digest([10, 2, 1]) == digest(["1", "2", "10"])
+    assert digest([1, 2]) != digest([1, 2, 3])
+    m = Membership()
+    for a in ("10", "2", "1"):
+        m.put(a, 1)
+    assert m.members == ("1", "2", "10")
+
+
+# --- envelopes ----------------------------------------------------------------------------------
+
+
+def _env(**kw) -> Envelope:
+    base = dict(swarm="s1", kind=Kind.EPOS, sender="4", incarnation=7, run=0, epoch=1, view="ab",
+                iteration=3, body=b"x")
+    base.update(kw)
+    return Envelope(**base)
+
+
+def test_envelope_round_trip_and_golden_bytes():
+    env = _env()
+    assert open_envelope(env.encode(), "s1") == env
+    # An accidental change of the envelope layout must fail here loudly.
+    assert env.encode().hex() == "9ba4646f726c01a2733101a134070001a2616203c40178"
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b"", "not-msgpack"),
+        (b"\xc1", "not-msgpack"),
+        (msgpack.packb({"a": 1}), "not-envelope"),
+        (msgpack.packb(["dorl", 2, "s1", 1, "4", 7, 0, 1, "ab", 3, b"x"]), "schema-version"),
+        (_env(swarm="other").encode(), "wrong-swarm"),
+        (msgpack.packb(["dorl", 1, "s1", 99, "4", 7, 0, 1, "ab", 3, b"x"]), "bad-kind"),
+        (msgpack.packb(["dorl", 1, "s1", 1, "4", -1, 0, 1, "ab", 3, b"x"]), "bad-field"),
+        (msgpack.packb(["dorl", 1, "s1", 1, "4", 7, 0, 1, "ab", 3, "not-bytes"]), "bad-field"),
+        (b"\x00" * (2 << 20), "oversized"),
+    ],
+)
+def test_bad_envelopes_are_rejected_with_a_reason(payload, reason):
+    with pytest.raises(Rejected) as err:
+        open_envelope(payload, "s1")
+    assert err.value.reason == reason
+
+
+def test_random_bytes_only_ever_raise_rejected():
+    rng = random.Random(0)
+    good = _env().encode()
+    for _ in range(3000):
+        if rng.random() < 0.5:
+            data = bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 64)))
+        else:  # mutate a valid envelope: the nastier inputs
+            data = bytearray(good)
+            for _ in range(rng.randint(1, 4)):
+                data[rng.randrange(len(data))] = rng.getrandbits(8)
+            data = bytes(data)
+        try:
+            open_envelope(data, "s1")
+        except Rejected:
+            pass
+
+
+# --- fault plans --------------------------------------------------------------------------------
+
+
+def test_fault_plan_is_seeded_and_validated():
+    data = {"seed": 5, "fault": [
+        {"action": "kill", "at_iteration": 3, "random": 2},
+        {"action": "freeze", "at_s": 0.5, "agents": ["root"], "duration_s": 1.5},
+        {"action": "delay", "at_s": 1, "agents": [2], "delay_ms": 40},
+    ]}
+    a = parse_plan(data, list(range(16)))
+    b = parse_plan(data, list(range(16)))
+    assert a == b and len(a.faults[0].agents) == 2
+    assert a.faults[1].agents == ("root",) and a.faults[1].duration_s == 1.5
+    assert a.needs_netns  # the delay fault
+    other = parse_plan({**data, "seed": 6}, list(range(16)))
+    assert other.faults[0].agents != a.faults[0].agents or other.seed != a.seed
+
+
+@pytest.mark.parametrize(
+    "fault, words",
+    [
+        ({"action": "explode", "at_s": 1, "agents": [1]}, "action"),
+        ({"action": "kill", "agents": [1]}, "exactly one of at_s or at_iteration"),
+        ({"action": "kill", "at_s": 1, "at_iteration": 2, "agents": [1]}, "exactly one"),
+        ({"action": "kill", "at_s": 1}, "or random = N"),
+        ({"action": "kill", "at_s": 1, "agents": [99]}, "not one of the swarm's ids"),
+        ({"action": "delay", "at_s": 1, "agents": [1]}, "delay_ms > 0"),
+        ({"action": "kill", "at_s": -1, "agents": [1]}, "at_s"),
+        ({"action": "kill", "at_s": 1, "agents": [1], "when": 3}, "unknown field"),
+        ({"action": "heal", "at_s": 1, "agents": [1], "duration_s": 2}, "no meaning"),
+    ],
+)
+def test_bad_fault_plans_name_the_problem(fault, words):
+    with pytest.raises(FaultPlanError, match=words):
+        parse_plan({"fault": [fault]}, [0, 1, 2])
+
+
+def test_ss_counters_parse():
+    text = ("0 0 127.0.0.1:7447 127.0.0.1:5000\n\t bbr bytes_sent:12 bytes_acked:10 bytes_received:99 x\n"
+            "0 0 127.0.0.1:7447 127.0.0.1:5002\n\t cubic bytes_acked:1 bytes_received:2\n")
+    assert parse_ss(text) == {"127.0.0.1:5000": (10, 99), "127.0.0.1:5002": (1, 2)}
+
+
+def test_keys_parse_alive():
+    k = Keys("s1")
+    assert k.parse_alive(k.alive("12", 99)) == ("12", 99)
+    assert k.parse_alive("dorl/s2/alive/12/99") is None
+    assert k.parse_alive("dorl/s1/alive/12/x") is None
+    with pytest.raises(ValueError):
+        Keys("bad/name")
+
+
+# --- runtimes on an in-memory bus ---------------------------------------------------------------
+
+
+class Bus:
+    """Delivers puts between AgentRuntimes in FIFO order; timers fire only when asked."""
+
+    def __init__(self, keys: Keys) -> None:
+        self.keys = keys
+        self.rts: dict[int, AgentRuntime] = {}
+        self.queue: list[tuple[str, bytes]] = []
+        self.timers: dict[tuple[int, object], float] = {}
+        self.reports: list[dict] = []
+        self.dead: set[int] = set()
+        self.clock = itertools.count()
+
+    def add(self, data: AgentData) -> AgentRuntime:
+        aid = data.agent
+        rt = AgentRuntime(
+            data, self.keys, 1, put=self.queue_put, set_timer=lambda t, d, a=aid: self.timers.__setitem__((a, t), d),
+            cancel_timer=lambda t, a=aid: self.timers.pop((a, t), None), clock=lambda: float(next(self.clock)),
+        )
+        self.rts[aid] = rt
+        return rt
+
+    def queue_put(self, key: str, payload: bytes) -> None:
+        self.queue.append((key, payload))
+
+    def pump(self, limit: int = 1_000_000) -> None:
+        n = 0
+        while self.queue and n < limit:
+            key, payload = self.queue.pop(0)
+            n += 1
+            parts = key.split("/")
+            if parts[2] == "report":
+                env = open_envelope(payload, self.keys.swarm)
+                self.reports.append(msgpack.unpackb(env.body, strict_map_key=False))
+            elif parts[2] == "epos":
+                to = int(parts[3])
+                if to not in self.dead:
+                    self.rts[to].on_payload("epos", key, payload)
+            elif parts[2] == "ctl":
+                for a, rt in self.rts.items():
+                    if a not in self.dead:
+                        rt.on_payload("ctl", key, payload)
+
+    def liveliness(self, agent: int, deleted: bool) -> None:
+        for a, rt in self.rts.items():
+            if a not in self.dead:
+                rt.on_liveliness(self.keys.alive(str(agent), 1), deleted)
+
+    def fire_timers(self) -> None:
+        for (a, token) in list(self.timers):
+            if a not in self.dead:
+                self.timers.pop((a, token), None)
+                self.rts[a].on_timer(token)
+
+    def ctl(self, body: dict, run: int) -> None:
+        env = Envelope(self.keys.swarm, Kind.CTL, CTL_SENDER, 0, run, 0, "", -1, pack_map(body))
+        self.queue_put(self.keys.ctl, env.encode())
+
+
+def _run_body(cfg: EposConfig, run: int = 0) -> dict:
+    return {"cmd": "run", "run": run, "epos": {
+        "global_cost": cfg.global_cost, "local_cost": cfg.local_cost, "alpha": 0.0, "beta": 0.0,
+        "iterations": cfg.iterations, "children": cfg.children, "seed": cfg.seed, "timeout": 1.0}}
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    return write_dataset(tmp_path / "ds", agents=9, plans=12, dim=48, ones=5, seed=4)
+
+
+def _bus(dataset, n=9) -> Bus:
+    bus = Bus(Keys("mem"))
+    for a in range(n):
+        bus.add(AgentData.from_dataset(dataset, a))
+    for a in range(n):
+        bus.liveliness(a, deleted=False)
+    bus.pump()  # the view reports
+    bus.reports.clear()
+    return bus
+
+
+def test_in_memory_runtimes_select_what_the_engine_selects(dataset):
+    # GIVEN nine runtimes that see each other alive
+    cfg = EposConfig(iterations=12, seed=2)
+    bus = _bus(dataset)
+    # WHEN a run is triggered and every message is delivered
+    bus.ctl(_run_body(cfg), 0)
+    bus.pump()
+    # THEN each agent's selections are the in-process engine's
+    ref = run_cores(read_dataset(dataset).problem(), cfg)
+    done = {r["agent"]: r for r in bus.reports if r["ev"] == "done"}
+    assert len(done) == 9
+    for a, d in done.items():
+        assert [d["selected"][str(i)] for i in range(12)] == [s[a] for s in ref.selected]
+    costs = [r["global_cost"] for r in bus.reports if r["ev"] == "iteration"]
+    assert costs == ref.global_cost
+    assert sum(d["meter"]["messages"] for d in done.values()) == 2 * (9 - 1) * 12
+
+
+@pytest.mark.parametrize("victim", [8, 3, 0])  # the root, an inner node, a leaf
+def test_survivors_agree_on_a_view_and_finish(dataset, victim):
+    cfg = EposConfig(iterations=10, seed=1)
+    bus = _bus(dataset)
+    bus.ctl(_run_body(cfg), 0)
+    bus.pump(limit=40)  # part-way into the run
+    # WHEN the victim dies and the survivors learn it from liveliness (one by one, the
+    # DELETE repeated) while messages are still in flight
+    bus.dead.add(victim)
+    for a in sorted(set(bus.rts) - {victim}):
+        bus.rts[a].on_liveliness(bus.keys.alive(str(victim), 1), True)
+        bus.pump(limit=3)
+        bus.rts[a].on_liveliness(bus.keys.alive(str(victim), 1), True)
+    for _ in range(20):
+        bus.pump()
+        bus.fire_timers()
+    # THEN all eight finish in the same view, with the same epoch
+    done = {r["agent"]: r for r in bus.reports if r["ev"] == "done"}
+    assert set(done) == set(range(9)) - {victim}
+    assert {d["epoch"] for d in done.values()} == {1}
+    assert len({d["digest"] for d in done.values()}) == 1
+    resumes = [r for r in bus.reports if r["ev"] == "resume"]
+    assert resumes and {r["iteration"] for r in resumes} == {resumes[0]["iteration"]}
+    costs = [r["global_cost"] for r in bus.reports if r["ev"] == "iteration"]
+    assert np.all(np.isfinite(costs))
+
+
+def test_minority_does_not_carry_on_alone(dataset):
+    cfg = EposConfig(iterations=10, seed=1)
+    bus = _bus(dataset, n=5)
+    bus.ctl(_run_body(cfg), 0)
+    bus.pump(limit=10)
+    # Agent 0 is cut off: it sees everybody else leave.
+    for a in range(1, 5):
+        bus.rts[0].on_liveliness(bus.keys.alive(str(a), 1), True)
+    assert bus.rts[0].state.isolated
+    bus.pump()
+    assert any(r["ev"] == "isolated" and r["agent"] == 0 for r in bus.reports)
