@@ -82,6 +82,7 @@ class ZenohOptions:
     credentials: Credentials | None = None
     dictionary_file: str | None = None
     tls: TlsFiles | None = None
+    connect_timeout_ms: int = 5000  # a client keeps retrying its router this long at open
     extra: dict[str, object] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -129,7 +130,7 @@ def build_config(opts: ZenohOptions):
     if opts.mode == "client":
         # A client that cannot reach its router fails fast at open; it reconnects on its own
         # afterwards (after a freeze or a healed partition) and redeclares its tokens.
-        _put(conf, "connect/timeout_ms", 5000)
+        _put(conf, "connect/timeout_ms", max(0, int(opts.connect_timeout_ms)))
     for key, value in opts.extra.items():
         _put(conf, key, value)
     return conf

@@ -27,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="Incarnation number for the liveliness token (default: from the clock).")
     p.add_argument("--epos-timeout", type=float, default=1.0,
                    help="Seconds an EPOS wait lasts before the core resends and reports a stall.")
+    p.add_argument("--connect-timeout-ms", type=int, default=5000,
+                   help="How long to keep trying the router at start (default 5000).")
     add_auth_options(p)
     p.set_defaults(func=run)
 
@@ -60,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         zopts = ZenohOptions(
             mode="client", connect=tuple(args.connect), lease_ms=args.lease_ms,
             credentials=credentials_from_args(args), tls=tls_from_args(args),
+            connect_timeout_ms=args.connect_timeout_ms,
         )
         data = AgentData.from_dataset(args.dataset, agent, args.plans)
     except (ValueError, OSError) as err:  # DatasetError is a ValueError

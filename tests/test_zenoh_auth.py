@@ -1,0 +1,89 @@
+"""Zenoh sessions as the swarm configures them, against a real `dorl router` process: user/password
+authentication refuses strangers, liveliness history shows who is already there."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+
+import pytest
+
+from dorl_runtime.agent.zconf import Credentials, ZenohOptions, build_config, open_session
+from dorl_runtime.swarm.orchestrator import free_port
+from dorl_runtime.swarm.procs import Children, dorl_command
+from dorl_runtime.swarm.synthetic import write_dataset
+
+pytestmark = pytest.mark.timeout(60)
+CREDS = Credentials("dorl", "s3cret-pw")
+
+
+@pytest.fixture(scope="module")
+def router():
+    port = free_port()
+    env = {"DORL_ZENOH_USER": CREDS.user, "DORL_ZENOH_PASSWORD": CREDS.password, "PATH": "/usr/bin:/bin"}
+    import os
+
+    env = {**os.environ, **env}
+    with Children() as kids:
+        r = kids.spawn("router", dorl_command("router", "--listen", f"tcp/127.0.0.1:{port}"),
+                       env=env, stdout=subprocess.PIPE)
+        line = r.proc.stdout.readline()  # the router's ready line (bounded by the module timeout)
+        assert line.startswith(b"dorl-router ready"), line
+        yield f"tcp/127.0.0.1:{port}"
+
+
+def _client(endpoint: str, creds: Credentials | None) -> ZenohOptions:
+    # A short connect timeout: a refused client would otherwise retry for 5 s.
+    return ZenohOptions(mode="client", connect=(endpoint,), credentials=creds, connect_timeout_ms=300)
+
+
+def test_right_credentials_join_and_see_history(router):
+    with open_session(_client(router, CREDS)) as a, open_session(_client(router, CREDS)) as b:
+        token = a.liveliness().declare_token("dorl/t/alive/1/1")
+        seen = threading.Event()
+        keys: list[str] = []
+
+        def on_sample(sample):
+            keys.append(str(sample.key_expr))
+            seen.set()
+
+        sub = b.liveliness().declare_subscriber("dorl/t/alive/*/*", on_sample, history=True)
+        try:
+            assert seen.wait(10), "the token declared before the subscriber was not reported"
+            assert keys == ["dorl/t/alive/1/1"]
+        finally:
+            sub.undeclare()
+            token.undeclare()
+
+
+@pytest.mark.parametrize("creds", [None, Credentials("dorl", "wrong"), Credentials("intruder", "s3cret-pw")])
+def test_strangers_are_refused(router, creds):
+    import zenoh
+
+    with pytest.raises(zenoh.ZError):
+        open_session(_client(router, creds)).close()
+
+
+def test_agent_without_credentials_cannot_join(router, tmp_path):
+    ds = write_dataset(tmp_path / "ds", agents=1, plans=2, dim=8)
+    res = subprocess.run(
+        dorl_command("agent", "--id", "0", "--connect", router, "--dataset", str(ds),
+                     "--user", "dorl", "--password", "wrong", "--connect-timeout-ms", "300"),
+        capture_output=True, text=True, timeout=30,
+    )
+    assert res.returncode == 2
+    assert "cannot join the swarm" in res.stderr
+
+
+def test_config_keys_are_zenoh_keys():
+    # insert_json5 refuses unknown keys: building every variant proves the keys exist.
+    build_config(ZenohOptions(mode="router", listen=("tcp/127.0.0.1:0",), credentials=CREDS,
+                              dictionary_file="/dev/null", lease_ms=1000))
+    build_config(ZenohOptions(mode="client", connect=("tls/127.0.0.1:1",), lease_ms=500))
+    with pytest.raises(ValueError):
+        ZenohOptions(mode="client", connect=())
+    with pytest.raises(ValueError):
+        ZenohOptions(mode="client", connect=("http://x",))
+    with pytest.raises(ValueError):
+        Credentials("a:b", "c")
