@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import sys
 from pathlib import Path
 
 
@@ -64,6 +63,21 @@ def _files(text: str | None) -> list[str]:
     return [p for p in (text or "").split(",") if p]
 
 
+def _scenario_command(args: argparse.Namespace) -> str:
+    """The build command as it would be typed again (for the provenance), from the parsed flags."""
+    cmd = ["dorl", "traffic", "build"]
+    for flag, value in (("--source", args.source), ("--net", args.net), ("--routes", args.routes),
+                        ("--additional", args.additional), ("--origin", args.origin), ("--size", args.size),
+                        ("--cell", f"{args.cell:g}"), ("--warmup", None if args.warmup is None else f"{args.warmup:g}"),
+                        ("--periods", str(args.periods)),
+                        ("--max-minutes", None if args.max_minutes is None else str(args.max_minutes)),
+                        ("--seed", None if args.seed is None else str(args.seed)), ("--clock", args.clock),
+                        ("--step-length", f"{args.step_length:g}")):
+        if value is not None:
+            cmd.append(f"{flag}={value}")
+    return shlex.join(cmd)
+
+
 def run_build(args: argparse.Namespace) -> int:
     from dorl_runtime.cli.main import UserError
     from dorl_runtime.env.traffic.build import build_grid, build_scenario, default_out
@@ -92,7 +106,7 @@ def run_build(args: argparse.Namespace) -> int:
                 origin=origin, size=(size[0], size[-1]), cell=args.cell,
                 warmup_min=10.0 if args.warmup is None else args.warmup, periods=args.periods,
                 max_minutes=args.max_minutes, seed=args.seed, clock=args.clock, step_length=args.step_length,
-                progress=not args.no_progress, command=shlex.join(["dorl", *sys.argv[1:]]) if sys.argv[1:] else None,
+                progress=not args.no_progress, command=_scenario_command(args),
             )
             out = Path(args.out) if args.out else default_out(source or args.net, "")
         save_testbed(out, tb)

@@ -147,6 +147,7 @@ def build_scenario(source: str | None = None, *, net: str | None = None, routes:
         else:
             raise TestbedError("no scenario: give --source FILE.sumocfg, or --net and --routes")
         window = window_in_net(scen.net_file, size, cell, origin)
+        scenario.preflight(scen)
         log.info("simulating scenario", scenario=scen.label, window=window.as_dict(), sim_minutes=to_simulate,
                  warmup_min=warmup_min)
         args = list(scen.sumo_args) + ["--route-steps", "0"]  # all routes loaded: 'no vehicles left' is exact

@@ -41,20 +41,26 @@ LOCAL = {"numLanes": "1", "speed": "8.33", "priority": "1"}
 
 # zone: (x, y, sigma) in network metres; X = gateways on the border, BG = background (everywhere)
 ZONES = {
-    "centre": (1100.0, 1100.0, 250.0),
-    "housing_nw": (550.0, 1650.0, 300.0),
-    "housing_se": (1650.0, 550.0, 300.0),
-    "business_ne": (1700.0, 1550.0, 250.0),
-    "shops_sw": (550.0, 600.0, 250.0),
+    "centre": (1100.0, 1100.0, 200.0),
+    "housing_nw": (550.0, 1650.0, 250.0),
+    "housing_se": (1650.0, 550.0, 250.0),
+    "business_ne": (1700.0, 1600.0, 200.0),
+    "shops_sw": (550.0, 550.0, 200.0),
 }
 ZONE_NAMES = (*ZONES, "gateways", "background")
 # phase: (centre hour, width in hours, origin shares, destination shares) over ZONE_NAMES
+# (centre, housing_nw, housing_se, business_ne, shops_sw, gateways, background)
 PHASES = {
-    "night": (2.5, 2.5, (0.15, 0.10, 0.10, 0.05, 0.15, 0.20, 0.25), (0.10, 0.20, 0.20, 0.02, 0.05, 0.20, 0.23)),
-    "morning": (8.0, 1.5, (0.05, 0.30, 0.25, 0.03, 0.02, 0.25, 0.10), (0.40, 0.03, 0.03, 0.25, 0.02, 0.10, 0.17)),
-    "midday": (12.5, 2.0, (0.25, 0.10, 0.10, 0.15, 0.15, 0.10, 0.15), (0.25, 0.10, 0.10, 0.10, 0.25, 0.10, 0.10)),
-    "evening": (17.5, 1.75, (0.35, 0.04, 0.04, 0.25, 0.07, 0.10, 0.15), (0.06, 0.25, 0.22, 0.02, 0.15, 0.20, 0.10)),
-    "late": (21.5, 1.5, (0.25, 0.05, 0.05, 0.05, 0.30, 0.10, 0.20), (0.10, 0.25, 0.25, 0.02, 0.08, 0.15, 0.15)),
+    # night: little but regional through traffic and trips home
+    "night": (2.5, 2.5, (0.10, 0.05, 0.05, 0.00, 0.10, 0.35, 0.35), (0.10, 0.10, 0.10, 0.00, 0.00, 0.35, 0.35)),
+    # morning commute: housing and the region into the centre and the business park
+    "morning": (8.0, 1.5, (0.04, 0.35, 0.30, 0.00, 0.03, 0.20, 0.08), (0.45, 0.00, 0.00, 0.35, 0.05, 0.05, 0.10)),
+    # midday: errands between centre, shops and business park
+    "midday": (12.5, 2.0, (0.30, 0.05, 0.05, 0.20, 0.25, 0.05, 0.10), (0.30, 0.05, 0.05, 0.15, 0.35, 0.05, 0.05)),
+    # evening commute: back out, with a stop at the shops
+    "evening": (17.5, 1.75, (0.35, 0.03, 0.02, 0.30, 0.10, 0.05, 0.15), (0.00, 0.30, 0.25, 0.00, 0.20, 0.15, 0.10)),
+    # late evening: leisure in the south-west and the centre, then home
+    "late": (21.5, 1.5, (0.30, 0.05, 0.05, 0.00, 0.40, 0.05, 0.15), (0.10, 0.30, 0.30, 0.00, 0.00, 0.15, 0.15)),
 }
 VTYPES = (
     ("car", 0.90, 'vClass="passenger" length="4.5" accel="2.6" decel="4.5" sigma="0.5"'),

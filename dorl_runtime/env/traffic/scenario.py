@@ -9,12 +9,15 @@ land in that folder too.
 
 from __future__ import annotations
 
+import gzip
 import os
+import subprocess
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from dorl_runtime.env.traffic.testbed import TestbedError
+from dorl_runtime.env.traffic.tools import sumo_home
 
 _DROPPED_SECTIONS = {"output", "report", "gui_only"}
 _DROPPED_OPTIONS = {"end"}  # the build decides how long to simulate
@@ -26,10 +29,24 @@ class Scenario:
     net_file: Path  # the original network file (window bounds)
     sumo_args: list[str]  # input options for libsumo.start
     files: dict = field(default_factory=dict)  # role -> original paths, for provenance
+    begin: float = 0.0  # the simulation's begin time in seconds
 
 
 def _split_files(value: str) -> list[str]:
     return [p for p in value.replace(",", " ").split() if p]
+
+
+def _check_xml(path: Path, label: str) -> None:
+    """A malformed input file can crash SUMO inside this process (libsumo segfaults): parse it first."""
+    opener = gzip.open if path.name.endswith(".gz") else open
+    try:
+        with opener(path, "rb") as fh:
+            for _ in ET.iterparse(fh, events=("end",)):
+                pass
+    except ET.ParseError as err:
+        raise TestbedError(f"{label}: {path} is not well-formed XML ({err})") from None
+    except OSError as err:
+        raise TestbedError(f"{label}: cannot read {path} ({err})") from None
 
 
 def _link_inputs(paths: list[Path], workdir: Path, role: str, label: str) -> list[str]:
@@ -37,6 +54,7 @@ def _link_inputs(paths: list[Path], workdir: Path, role: str, label: str) -> lis
     for i, p in enumerate(paths):
         if not p.is_file():
             raise TestbedError(f"{label}: {role} file {p} does not exist")
+        _check_xml(p, label)
         link = workdir / f"{role}{i}-{p.name}"
         os.symlink(p.resolve(), link)
         out.append(str(link))
@@ -94,4 +112,37 @@ def from_sumocfg(cfg: str | os.PathLike, workdir: Path) -> Scenario:
         raise TestbedError(f"{label}: the configuration names no <net-file>")
     clean = workdir / "scenario.sumocfg"
     tree.write(clean)
-    return Scenario(label, net_file, ["-c", str(clean)], files)
+    begin_el = root.find("time/begin")
+    try:
+        begin = _seconds(begin_el.get("value", "0")) if begin_el is not None else 0.0
+    except ValueError:
+        raise TestbedError(f"{label}: <begin value={begin_el.get('value')!r}> is not a time") from None
+    return Scenario(label, net_file, ["-c", str(clean)], files, begin)
+
+
+def _seconds(text: str) -> float:
+    """SUMO times: seconds, or [[D:]H:]M:S."""
+    parts = [float(p) for p in text.strip().split(":")]
+    out = 0.0
+    for p, unit in zip(reversed(parts), (1, 60, 3600, 86400)):
+        out += p * unit
+    return out
+
+
+def preflight(scen: Scenario) -> None:
+    """Load the scenario once with the `sumo` binary in a child process.
+
+    SUMO reports what it rejects there without any risk to this process (some broken inputs
+    crash SUMO outright, which inside libsumo would kill the build with no message).
+    """
+    exe = sumo_home() / "bin" / "sumo"
+    cmd = [str(exe), *scen.sumo_args, "--end", f"{scen.begin + 1:g}", "--no-step-log", "--no-warnings",
+           "--duration-log.disable", "--route-steps", "0"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(scen.sumo_args[1]).parent)
+    if proc.returncode == 0:
+        return
+    errors = [ln.strip() for ln in (proc.stderr + proc.stdout).splitlines() if ln.startswith("Error")]
+    detail = "; ".join(dict.fromkeys(errors))[:800]
+    if proc.returncode < 0:
+        detail = f"SUMO crashed (signal {-proc.returncode}) loading it" + (f": {detail}" if detail else "")
+    raise TestbedError(f"{scen.label}: SUMO rejected the scenario: {detail or f'exit code {proc.returncode}'}")

@@ -161,10 +161,17 @@ def save_testbed(path: str | os.PathLike, testbed: Testbed) -> None:
             )
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a testbed is ordinary, shareable data
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def vehicles_per_hour(tb: Testbed) -> float:
@@ -198,3 +205,6 @@ def testbed_info(tb: Testbed) -> dict:
         "empty_cell_minutes": round(float((tb.values == 0).mean()), 4),
         "provenance": tb.provenance,
     }
+
+
+testbed_info.__test__ = False  # type: ignore[attr-defined]  # pytest would collect it when imported in tests
