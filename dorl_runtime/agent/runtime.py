@@ -336,6 +336,7 @@ class AgentRuntime:
         if st.detect_wall is None or st.resumed_epoch == st.view.epoch:
             st.detect_wall = self.clock()
         epoch = len(st.start_members) - len(survivors)
+        gone = sorted(set(st.view.members) - set(survivors))
         st.view = View(st.run, epoch, survivors)
         st.syncs = {}
         if 2 * len(survivors) <= len(st.start_members):
@@ -344,7 +345,7 @@ class AgentRuntime:
             self.report({"ev": "isolated", "run": st.run, "members": len(survivors)})
             return
         self.report({"ev": "detect", "run": st.run, "epoch": epoch, "members": len(survivors),
-                     "digest": st.view.digest, "t": st.detect_wall})
+                     "digest": st.view.digest, "gone": gone, "t": self.clock()})
         self._send_sync(st)
         self._replay()
 

@@ -77,6 +77,7 @@ class FaultRecord:
     detect_s: float | None = None
     resume_s: float | None = None
     repair_s: float | None = None
+    epoch: int | None = None  # the view epoch in which the survivors noticed this fault
 
     def to_json(self) -> dict:
         return {
@@ -229,8 +230,6 @@ class Swarm:
         )
         if spec.max_plans is not None:
             argv += ["--plans", str(spec.max_plans)]
-        if spec.mode == "all-to-all":
-            argv += ["--all-to-all"]
         return argv
 
     def spawn_agent(self, agent: int) -> Child:
@@ -379,17 +378,19 @@ class Swarm:
                                 and ev["iteration"] + 1 >= rec.fault.at_iteration:
                             fire(rec)
                     for rec in records:
-                        if rec.applied_t is not None and rec.repair_s is None and ev["t"] > rec.applied_t \
-                                and ev.get("epoch", 0) > 0:
+                        if rec.epoch is not None and rec.repair_s is None and ev.get("epoch", 0) >= rec.epoch:
                             rec.repair_s = ev["t"] - rec.applied_t
                 elif kind == "detect":
+                    gone = set(ev.get("gone") or [])
                     for rec in records:
-                        if rec.applied_t is not None and rec.detect_s is None and ev["t"] >= rec.applied_t:
+                        if rec.applied_t is not None and rec.detect_s is None and gone & set(rec.targets):
                             rec.detect_s = ev["t"] - rec.applied_t
+                            rec.epoch = ev.get("epoch")
                 elif kind == "resume":
-                    report.iterations_redone = max(report.iterations_redone, 0) + int(ev.get("redone", 0))
+                    if ev.get("redone"):
+                        report.iterations_redone += int(ev["redone"])
                     for rec in records:
-                        if rec.applied_t is not None and rec.resume_s is None and ev["t"] >= rec.applied_t:
+                        if rec.epoch is not None and rec.resume_s is None and ev.get("epoch", 0) >= rec.epoch:
                             rec.resume_s = ev["t"] - rec.applied_t
                 elif kind == "done":
                     done[ev["agent"]] = ev

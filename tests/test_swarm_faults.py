@@ -1,0 +1,70 @@
+"""Failures during a run, with real processes and signals: a killed agent, a frozen one, the root.
+
+The survivors notice through liveliness (1 s lease), agree on a new view, finish the run, and a
+frozen agent that is thawed takes part in the next run.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from dorl_runtime.epos.problem import EposConfig
+from dorl_runtime.swarm.faults import parse_plan
+from dorl_runtime.swarm.orchestrator import Swarm, SwarmSpec
+from dorl_runtime.swarm.synthetic import write_dataset
+
+pytestmark = pytest.mark.timeout(150)
+AGENTS = 8
+
+
+def _run(spec: SwarmSpec, runs: int):
+    async def go():
+        async with Swarm(spec) as sw:
+            return [await sw.run() for _ in range(runs)]
+
+    return asyncio.run(go())
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("faults") / "ds", agents=AGENTS, plans=12, dim=64, seed=5)
+
+
+def test_kill_and_freeze_during_a_run(dataset):
+    # GIVEN a plan that kills one agent early and freezes another for 2.5 s later in the run
+    plan = parse_plan({"seed": 3, "fault": [
+        {"action": "kill", "at_iteration": 3, "agents": [2]},
+        {"action": "freeze", "at_s": 0.2, "agents": [5], "duration_s": 2.0},
+    ]}, list(range(AGENTS)))
+    # Enough iterations that the run outlasts the freeze's detection (about one lease).
+    cfg = EposConfig(iterations=300, seed=1, timeout=1.0)
+    spec = SwarmSpec(str(dataset), list(range(AGENTS)), cfg, faults=plan, run_timeout_s=90)
+    first, second = _run(spec, 2)
+    # THEN the first run completes with the six survivors in epoch 2 (two departures)
+    assert first.completed
+    assert first.survivors == [0, 1, 3, 4, 6, 7]
+    kill, freeze = first.faults
+    assert kill.applied_t is not None and freeze.applied_t is not None
+    assert kill.detect_s is not None and kill.detect_s < 1.0  # a dead socket is seen at once
+    assert freeze.detect_s is not None and 0.5 < freeze.detect_s < 5.0  # the lease runs out
+    assert freeze.repair_s is not None
+    assert max(first.epochs) == 2 and len(first.final) == 6
+    assert len(first.global_cost) >= cfg.iterations  # a repaired iteration may be redone
+    # AND the thawed agent is back for the next run; the killed one is not
+    assert second.completed and second.survivors == [0, 1, 3, 4, 5, 6, 7]
+    assert second.messages == 2 * (7 - 1) * cfg.iterations
+
+
+def test_root_killed_and_restarted(dataset):
+    plan = parse_plan({"fault": [
+        {"action": "kill", "at_iteration": 2, "agents": ["root"], "duration_s": 0.2},
+    ]}, list(range(AGENTS)))
+    cfg = EposConfig(iterations=200, seed=2, timeout=1.0)
+    spec = SwarmSpec(str(dataset), list(range(AGENTS)), cfg, faults=plan, run_timeout_s=60)
+    first, second = _run(spec, 2)
+    assert first.completed and first.survivors == list(range(AGENTS - 1))  # 7 was the root
+    assert first.faults[0].targets == [AGENTS - 1]
+    # the restarted root (a new incarnation) rejoins for run 1 and is the root again
+    assert second.completed and second.survivors == list(range(AGENTS))
