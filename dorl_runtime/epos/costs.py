@@ -154,44 +154,44 @@ class GlobalCost:
 
     `direct(x)` computes the cost of dense responses in the reference's operation order
     (left-to-right sums, the same subtractions and scalings), so where I-EPOS sees an exact tie
-    so do we, and the tie-break draws stay in step. `from_moments(Σx, Σx², Σw·x)` serves sparse
-    integer plans: moments add up, so all plans are scored from the base's moments, per-plan
-    constants and one gather per plan; with integer responses the moments are exact.
+    so do we, and the tie-break draws stay in step. `from_moments(Σx, Σx², Σg·x)` serves integer
+    problems — sparse integer plans and an integer goal, the drone case: moments add up, so all
+    plans are scored from the base's moments, per-plan constants and one gather per plan, and
+    because every moment is an exact integer, any way of summing them gives the same bits.
 
-    Both work on any leading batch shape and reduce the last axis only, so a row's result never
-    depends on the rest of the batch (the cores and the fast path agree to the last bit).
+    `integral` says which form the agents use for the whole problem. Both forms work on any
+    leading batch shape and reduce the last axis only, so a row's result never depends on the
+    rest of the batch (the cores and the fast path agree to the last bit).
     """
 
     name: str
     dim: int
     goal: np.ndarray | None
-    w: np.ndarray | None  # goal-derived weights for the moment form (None for var)
-    ww: float  # Σw²
-    w_sum: float  # Σw
+    integral: bool  # decide from moments (exact integers) rather than in the reference's order
+    gg: float  # Σg²
+    g_sum: float  # Σg
+    g_norm: float  # ‖g‖
+    gc2: float  # Σ(g − ḡ)²
     goal_std: float
-    goal_mean: float
     goal_centred: np.ndarray | None  # g − mean(g), as the reference subtracts it
     goal_unit: np.ndarray | None  # g / (‖g‖ + 1e-10)
 
     @classmethod
-    def build(cls, name: str, goal: np.ndarray | None, dim: int) -> GlobalCost:
+    def build(cls, name: str, goal: np.ndarray | None, dim: int, *, integral: bool = False) -> GlobalCost:
         check_global_cost(name, goal, dim)
-        if name == "var":
-            return cls(name, dim, None, None, 0.0, 0.0, 0.0, 0.0, None, None)
+        if name == "var" or goal is None:
+            return cls(name, dim, None, integral, 0.0, 0.0, 0.0, 0.0, 0.0, None, None)
         g = np.array(goal, dtype=np.float64)
-        g_mean = float(seq_sum(g) / dim)
-        g_std = float(np.sqrt(_java_var(g)))
-        centred = g - g_mean
-        unit = g / (np.sqrt(seq_sum(g * g)) + _EPS)
-        if name in ("rmse", "sqr"):
-            w = g.copy()
-        elif name in ("epos-rmse", "xcorr"):
-            w = centred.copy()
-        else:  # rss
-            w = unit.copy()
-        for a in (g, centred, unit, w):
+        if integral and not np.all(g == np.round(g)):
+            raise ValueError("an integral cost model needs an integer-valued goal")
+        mean = seq_sum(g) / dim
+        centred = g - mean
+        norm = float(np.sqrt(seq_sum(g * g)))
+        unit = g / (norm + _EPS)
+        for a in (g, centred, unit):
             a.setflags(write=False)
-        return cls(name, dim, g, w, float(np.sum(w * w)), float(np.sum(w)), g_std, g_mean, centred, unit)
+        return cls(name, dim, g, integral, float(np.sum(g * g)), float(np.sum(g)), norm,
+                   float(np.sum(centred * centred)), float(np.sqrt(_java_var(g))), centred, unit)
 
     # --- direct, reference order ----------------------------------------------------------------
 
@@ -218,33 +218,38 @@ class GlobalCost:
         d = scaled - x  # epos-rmse
         return np.sqrt(seq_sum(d * d) / n)
 
-    __call__ = direct
+    def __call__(self, x: np.ndarray):
+        """The cost of dense responses in the form the agents decide with."""
+        return self.from_moments(*self.moments(x)) if self.integral else self.direct(x)
 
-    # --- moments, sparse plans --------------------------------------------------------------------
+    # --- moments ----------------------------------------------------------------------------------
 
     def moments(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(Σx, Σx², Σg·x) over the last axis."""
+        x = np.asarray(x, dtype=np.float64)
         s1 = x.sum(axis=-1)
         s2 = (x * x).sum(axis=-1)
-        sw = (x * self.w).sum(axis=-1) if self.w is not None else np.zeros_like(s1)
-        return s1, s2, sw
+        sg = (x * self.goal).sum(axis=-1) if self.goal is not None else np.zeros_like(s1)
+        return s1, s2, sg
 
-    def from_moments(self, s1, s2, sw):
+    def from_moments(self, s1, s2, sg):
         d = float(self.dim)
         name = self.name
         if name in ("rmse", "sqr"):
-            sq = np.maximum(s2 - 2.0 * sw + self.ww, 0.0)
+            sq = np.maximum(s2 - 2.0 * sg + self.gg, 0.0)
             return sq if name == "sqr" else np.sqrt(sq / d)
         mean = s1 / d
         variance = np.maximum(s2 / d - mean * mean, 0.0)
         if name == "var":
             return variance
-        if name == "rss":
-            norm = np.sqrt(s2) + _EPS
-            return np.maximum(s2 / (norm * norm) - 2.0 * sw / norm + self.ww, 0.0)
+        if name == "rss":  # ‖x/(‖x‖+ε) − g/(‖g‖+ε)‖² expanded
+            nx = np.sqrt(s2) + _EPS
+            ng = self.g_norm + _EPS
+            return np.maximum(s2 / (nx * nx) - 2.0 * sg / (nx * ng) + self.gg / (ng * ng), 0.0)
         std = np.sqrt(variance)
-        dot_centred = sw - mean * self.w_sum  # Σ(g − ḡ)(x − x̄)
+        dot_centred = sg - self.g_sum * s1 / d  # Σ(g − ḡ)(x − x̄)
         if name == "xcorr":
             return -dot_centred / (d * self.goal_std * std + _EPS)
         a = std / (self.goal_std + _EPS)  # epos-rmse: ‖a·(g − ḡ) − (x − x̄)‖² expanded
-        sq = a * a * self.ww - 2.0 * a * dot_centred + d * variance
+        sq = a * a * self.gc2 - 2.0 * a * dot_centred + d * variance
         return np.sqrt(np.maximum(sq, 0.0) / d)

@@ -21,13 +21,13 @@ from dorl_runtime.epos.costs import local_costs
 from dorl_runtime.epos.kernels import PlanBatch, reservoir_argmin_rows, score_combinations, score_plans
 from dorl_runtime.epos.messages import Down, Up
 from dorl_runtime.epos.problem import EposConfig, EposProblem, EposResult
-from dorl_runtime.epos.rng import agent_rng
+from dorl_runtime.epos.rng import JavaRandomBank, agent_seed
 from dorl_runtime.epos.tree import child_positions, depth_levels, order_members
 
 _DENSE_BATCH_ELEMENTS = 1 << 22  # cap on B·L·D floats per dense scoring batch
 
 
-class _Tree:
+class Tree:
     def __init__(self, size: int, k: int) -> None:
         self.size = size
         self.children = np.full((size, k), size, dtype=np.int64)  # `size` = the zero row
@@ -46,18 +46,35 @@ class _Tree:
 
 
 def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = False, run: int = 0) -> EposResult:
+    """The cores' result for this problem and config, computed without messages.
+
+    Integer problems (sparse integer plans, integer goal) take the moment-based path of
+    `fast_sparse.py`; others the generic batched path below.
+    """
+    if problem.integral and problem.model(config).integral:
+        from dorl_runtime.epos.fast_sparse import SparseRun
+
+        sparse = SparseRun(problem, config)
+        if measure_bytes:
+            sparse.on_iteration = lambda r, it, G, gd, gq: _count_bytes(
+                r.order, r.tree, it, r.n_sent, r.new_sub, r.new_d, r.new_q, r.kept_last, r.final, G, gd, gq, run)
+        return sparse.run()
+    return _run_generic(problem, config, measure_bytes=measure_bytes, run=run)
+
+
+def _run_generic(problem: EposProblem, config: EposConfig, *, measure_bytes: bool, run: int) -> EposResult:
     t0 = time.perf_counter()
     model = problem.model(config)
     order = order_members(problem.ids)
     index_of = {aid: i for i, aid in enumerate(problem.ids)}
     pidx = np.array([index_of[a] for a in order])  # position -> problem index
     u, dim, k = problem.agents, problem.dim, config.children
-    tree = _Tree(u, k)
+    tree = Tree(u, k)
     plans = [problem.plans[i] for i in pidx]
     local = [local_costs(config.local_cost, ps.costs) for ps in plans]
     alpha_all, beta_all = config.weights(u)
     alpha, beta = alpha_all[pidx], beta_all[pidx]
-    rngs = [agent_rng(config.seed, a) for a in order]
+    bank = JavaRandomBank([agent_seed(config.seed, a) for a in order])
     batches = {lvl: _batches(tree.levels[lvl], plans, local, model) for lvl in range(len(tree.levels))}
     combo_bits = np.arange(1 << k)
 
@@ -111,7 +128,7 @@ def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = 
                         model, others, held_prev[ich], new_sub[ich], others_d, others_q,
                         held_prev_d[ich], new_d[ich], held_prev_q[ich], new_q[ich], n[ip], alpha[ip], beta[ip])
                     valid = combo_bits[None, :] < (1 << tree.n_children[ip])[:, None]
-                    choice = reservoir_argmin_rows(np.where(valid, obj, np.inf), [rngs[p] for p in ip])
+                    choice = reservoir_argmin_rows(np.where(valid, obj, np.inf), bank, ip)
                     appr[inner] = ((choice[:, None] >> np.arange(k)[None, :]) & 1).astype(bool)
                     appr[inner] &= np.arange(k)[None, :] < tree.n_children[ip][:, None]
                 flat_ch = ich.ravel()
@@ -132,7 +149,7 @@ def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = 
             approvals[pos] = appr
             for bpos, batch in batches[lvl]:
                 _choose_plans(bpos, batch, model, G, gd, gq, prev_sel, prev_A, prev_ad, prev_aq,
-                              A, ad, aq, n, alpha, beta, rngs, sel, new_sub, new_d, new_q)
+                              A, ad, aq, n, alpha, beta, bank, sel, new_sub, new_d, new_q)
 
         # top-down: which subtrees keep this iteration's selections
         G_new, gd_new, gq_new = new_sub[0].copy(), float(new_d[0]), float(new_q[0])
@@ -179,7 +196,7 @@ def _batches(pos: np.ndarray, plans, local, model) -> list[tuple[np.ndarray, Pla
 
 
 def _choose_plans(pos, batch: PlanBatch, model, G, gd, gq, prev_sel, prev_A, prev_ad, prev_aq,
-                  A, ad, aq, n, alpha, beta, rngs, sel, new_sub, new_d, new_q) -> None:
+                  A, ad, aq, n, alpha, beta, bank, sel, new_sub, new_d, new_q) -> None:
     """Own plan of every agent in `pos`, then the subtree response each sends up."""
     rows = np.arange(pos.size)
     base = np.broadcast_to(G, (pos.size, G.size)).copy()
@@ -191,7 +208,7 @@ def _choose_plans(pos, batch: PlanBatch, model, G, gd, gq, prev_sel, prev_A, pre
     cur_d = gd - prev_ad[pos] + ad[pos] - prev_own
     cur_q = gq - prev_aq[pos] + aq[pos] - prev_own * prev_own
     obj = score_plans(model, base, batch, cur_d, cur_q, n[pos], alpha[pos], beta[pos])
-    chosen = reservoir_argmin_rows(obj, [rngs[p] for p in pos])
+    chosen = reservoir_argmin_rows(obj, bank, pos)
     sel[pos] = chosen
     sub = A[pos].copy()
     batch.add_selected(sub, chosen)

@@ -14,6 +14,7 @@ import numpy as np
 
 from dorl_runtime.epos.costs import GlobalCost, objective
 from dorl_runtime.epos.plans import PlanSet
+from dorl_runtime.epos.rng import JavaRandomBank
 
 
 class TieBreaker:
@@ -48,16 +49,33 @@ def reservoir_argmin(values: np.ndarray, rng) -> int:
     return int(ties[take[-1]]) if take.size else first
 
 
-def reservoir_argmin_rows(values: np.ndarray, rngs: Sequence) -> np.ndarray:
-    """`reservoir_argmin` per row; rows without ties skip the generator entirely."""
+def reservoir_argmin_rows(values: np.ndarray, bank: JavaRandomBank, rows: np.ndarray) -> np.ndarray:
+    """`reservoir_argmin` of every row at once; row b draws from agent rows[b] of the bank.
+
+    Same draws, same choices as the scalar version with that agent's generator; rows without
+    ties leave their generator untouched. Every row needs a finite first value (padding, +inf,
+    goes at the end).
+    """
     v = np.where(np.isnan(values), np.inf, values)
     runmin = np.minimum.accumulate(v, axis=1)
-    tied = ((v[:, 1:] == runmin[:, :-1]) & np.isfinite(v[:, 1:])).any(axis=1)
-    out = np.argmin(v, axis=1)
-    for b in np.flatnonzero(tied):
-        out[b] = reservoir_argmin(values[b], rngs[b])
-    if not np.isfinite(runmin[:, -1]).all():
-        raise ValueError("no candidate has a finite cost")
+    best = runmin[:, -1]
+    out = (v == best[:, None]).argmax(axis=1)  # the first minimum
+    events = v[:, 1:] == runmin[:, :-1]
+    n_events = events.sum(axis=1)
+    tied = np.flatnonzero(n_events)
+    if tied.size == 0:
+        return out
+    if not np.isfinite(v[tied, 0]).all():
+        raise ValueError("every row needs a finite first candidate")
+    ev = events[tied]
+    u = bank.draws(rows[tied], n_events[tied])
+    draw_of = np.cumsum(ev, axis=1) - 1  # which draw each event consumed
+    at_min = ev & (v[tied, 1:] == best[tied, None])
+    n_opt = np.cumsum(at_min, axis=1) + 1.0  # candidates sharing the minimum so far
+    u_event = u[np.arange(tied.size)[:, None], np.maximum(draw_of, 0)]
+    switch = at_min & (u_event <= 1.0 / n_opt)
+    last = switch.shape[1] - switch[:, ::-1].argmax(axis=1)  # index in v of the last switch
+    out[tied] = np.where(switch.any(axis=1), last, out[tied])
     return out
 
 
@@ -88,7 +106,7 @@ def score_combinations(
         combo += np.where(take[..., None], new[:, None, j, :], prev[:, None, j, :])
         combo_d += np.where(take, new_d[:, None, j], prev_d[:, None, j])
         combo_q += np.where(take, new_q[:, None, j], prev_q[:, None, j])
-    g = model.direct(others[:, None, :] + combo)
+    g = model(others[:, None, :] + combo)
     return objective(g, others_d[:, None] + combo_d, others_q[:, None] + combo_q,
                      n[:, None], alpha[:, None], beta[:, None])
 
@@ -190,7 +208,7 @@ def score_plans(
     moments (exact for their integer values), touching only each plan's non-zeros.
     """
     if plans.dense is not None:
-        g = model.direct(base[:, None, :] + plans.dense)
+        g = model(base[:, None, :] + plans.dense)
     else:
         b1, b2, bw = model.moments(base)
         dots = plans.dots(base)

@@ -30,6 +30,10 @@ class PlanSet:
     unit: bool = False  # sparse and every value is 1: skip the multiply
     _cache: dict = field(default_factory=dict, repr=False)
 
+    @property
+    def integral(self) -> bool:
+        return self.idx is not None
+
     def __len__(self) -> int:
         return int(self.costs.size)
 
@@ -115,20 +119,20 @@ class PlanSet:
             target[self.idx[l][keep]] -= self.val[l][keep]
 
     def constants(self, model: GlobalCost) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(Σp, Σp², Σw·p) per plan, cached per cost model."""
+        """(Σp, Σp², Σg·p) per plan, cached per cost model."""
         key = id(model)
         hit = self._cache.get(key)
         if hit is not None and hit[0] is model:
             return hit[1]
         if self.dense is not None:
-            consts = model.moments(self.dense)  # unused by the dense scoring, kept for uniformity
+            consts = model.moments(self.dense)
         else:
-            w = np.zeros(self.dim + 1)
-            if model.w is not None:
-                w[: self.dim] = model.w
+            g = np.zeros(self.dim + 1)
+            if model.goal is not None:
+                g[: self.dim] = model.goal
             s1 = self.val.sum(axis=-1)
             s2 = (self.val * self.val).sum(axis=-1)
-            sw = (w[self.idx] * self.val).sum(axis=-1)
-            consts = (s1, s2, sw)
+            sg = (g[self.idx] * self.val).sum(axis=-1)
+            consts = (s1, s2, sg)
         self._cache[key] = (model, consts)
         return consts

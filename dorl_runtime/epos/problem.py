@@ -33,8 +33,14 @@ class EposConfig:
     seed: int = 0
     timeout: float | None = None  # seconds a core waits before resending and reporting Stalled
     converge_after: int | None = None  # stop once the global cost is unchanged this many iterations
+    # how agents compute costs: "reference" (I-EPOS's operation order, bit-exact with it),
+    # "integer" (exact moments, fast for sparse integer plans) or "auto" (integer for sparse
+    # integer plans with an integer goal, reference otherwise). Every agent of a run must agree.
+    arithmetic: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.arithmetic not in ("auto", "reference", "integer"):
+            raise ValueError(f"arithmetic {self.arithmetic!r}: choose auto, reference or integer")
         if self.global_cost not in GLOBAL_COSTS:
             raise ValueError(f"global_cost {self.global_cost!r}: choose one of {', '.join(GLOBAL_COSTS)}")
         if self.local_cost not in LOCAL_COSTS:
@@ -93,8 +99,15 @@ class EposProblem:
     def agents(self) -> int:
         return len(self.plans)
 
+    @property
+    def integral(self) -> bool:
+        """Sparse integer plans and an integer goal (drones): agents decide from exact moments."""
+        goal_ok = self.goal is None or bool(np.all(self.goal == np.round(self.goal)))
+        return goal_ok and all(p.sparse for p in self.plans)
+
     def model(self, config: EposConfig) -> GlobalCost:
-        return GlobalCost.build(config.global_cost, self.goal, self.dim)
+        integral = self.integral if config.arithmetic == "auto" else config.arithmetic == "integer"
+        return GlobalCost.build(config.global_cost, self.goal, self.dim, integral=integral)
 
 
 @dataclass(slots=True)

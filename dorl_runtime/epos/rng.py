@@ -43,6 +43,13 @@ def _jump_tables(n: int) -> tuple[np.ndarray, np.ndarray]:
 _JUMP_MULT, _JUMP_ADD = _jump_tables(2 * _CHUNK)
 
 
+def _tables(steps: int) -> tuple[np.ndarray, np.ndarray]:
+    global _JUMP_MULT, _JUMP_ADD
+    if steps > _JUMP_MULT.size:
+        _JUMP_MULT, _JUMP_ADD = _jump_tables(max(steps, 2 * _JUMP_MULT.size))
+    return _JUMP_MULT, _JUMP_ADD
+
+
 def _signed(value: int, bits: int) -> int:
     return value - (1 << bits) if value >= 1 << (bits - 1) else value
 
@@ -86,6 +93,26 @@ class JavaRandom:
     def jump(self, steps: int) -> None:
         a, c = _affine_power(steps)
         self._state = (a * self._state + c) & _MASK
+
+
+class JavaRandomBank:
+    """Many agents' `JavaRandom` streams in one array, for drawing across agents at once."""
+
+    __slots__ = ("state",)
+
+    def __init__(self, seeds) -> None:
+        self.state = np.array([(int(s) ^ _MULT) & _MASK for s in seeds], dtype=np.uint64)
+
+    def draws(self, rows: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """(len(rows), max(counts)) doubles: row r holds the next counts[r] `nextDouble()`s of
+        agent rows[r] (the rest of the row is filler); each agent advances by its own count."""
+        m = int(counts.max())
+        mult, add = _tables(2 * m)
+        states = (mult[None, : 2 * m] * self.state[rows, None] + add[None, : 2 * m]) & np.uint64(_MASK)
+        hi = states[:, 0::2] >> np.uint64(22)
+        lo = states[:, 1::2] >> np.uint64(21)
+        self.state[rows] = states[np.arange(rows.size), 2 * counts - 1]
+        return ((hi << np.uint64(27)) + lo).astype(np.float64) * _DOUBLE_UNIT
 
 
 def agent_seed(master_seed: int, agent_index: int) -> int:
