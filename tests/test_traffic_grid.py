@@ -49,15 +49,20 @@ def test_shipped_demand_levels_and_daily_cycle(shipped):
         assert morning > 4 * night and evening > 4 * night
 
 
-def test_hotspots_move_inbound_morning_outbound_evening(shipped):
-    """Vehicles heading into the centre in the morning, out of it in the evening, on the dense map."""
+def test_hotspots_move_during_the_day_and_recur_the_next_day(shipped):
+    """Where the traffic is changes with the time of day (gridcity.PHASES), the same way on both days."""
     v = shipped["dense"].values
-    morning, evening = v[16:18].sum(axis=(0, 2)), v[34:36].sum(axis=(0, 2))  # 08–09 and 17–18
-    share_m, share_e = morning / morning.sum(), evening / evening.sum()
-    assert not np.allclose(share_m, share_e, atol=0.005)  # the spatial pattern changes over the day
-    # housing north-west (rows 0–1, cols 0–2) versus the business park north-east (rows 1–2, cols 6–7)
-    nw = [r * 8 + c for r in (0, 1) for c in (0, 1)]
-    assert share_m[nw].sum() != pytest.approx(share_e[nw].sum(), abs=1e-3)
+
+    def share(periods: slice, rows, cols) -> float:
+        per_cell = v[periods].sum(axis=(0, 2))
+        return per_cell[[r * 8 + c for r in rows for c in cols]].sum() / per_cell.sum()
+
+    shops_sw, business_ne, housing_nw = ((6, 7), (0, 1)), ((0, 1), (6, 7)), ((0, 1), (0, 1))
+    for day in (0, 1):
+        at = lambda h: slice(48 * day + 2 * h, 48 * day + 2 * h + 2)  # noqa: E731  (the hour h:00–h+1:00)
+        assert share(at(12), *shops_sw) > 2.5 * share(at(8), *shops_sw)  # shopping at midday
+        assert share(at(8), *business_ne) > 3 * share(at(21), *business_ne)  # offices: busy in the morning
+        assert share(at(8), *housing_nw) > 2 * share(at(12), *housing_nw)  # commuters leave home
 
 
 def test_sparse_concentrates_on_fewer_roads(shipped):
@@ -76,14 +81,13 @@ def test_short_rebuild_is_the_shipped_prefix(shipped, variant):
     assert np.array_equal(tb.entries, shipped[variant].entries[:60])
 
 
-def test_prefix_property_and_seed_under_peak_load():
+def test_prefix_property_under_peak_load():
     """A build is causal: 1 period from 17:00 equals the first period of 2 periods from 17:00."""
-    two = build_grid("dense", periods=2, start_hour=17, warmup_min=5, progress=False)
-    one = build_grid("dense", periods=1, start_hour=17, warmup_min=5, progress=False)
+    two = build_grid("dense", periods=2, start_hour=17, warmup_min=3, progress=False)
+    one = build_grid("dense", periods=1, start_hour=17, warmup_min=3, progress=False)
     assert np.array_equal(one.values, two.values[:1])
+    assert np.array_equal(one.entries, two.entries[:30])
     assert one.values.sum() > 5000  # a real evening peak, not an empty network
-    other = build_grid("dense", periods=1, start_hour=17, warmup_min=5, seed=2, progress=False)
-    assert not np.array_equal(other.values, one.values)
 
 
 def test_demand_hours_do_not_depend_on_build_length(tmp_path):
@@ -94,6 +98,8 @@ def test_demand_hours_do_not_depend_on_build_length(tmp_path):
         a.hour(k)  # drawing other hours first changes nothing
     for key, arr in a.hour(8).items():
         assert np.array_equal(arr, h8[key]), key
+    other = gridcity.Demand(edges, gridcity.VARIANTS["dense"], 8).hour(8)  # another seed, other trips
+    assert len(other["depart"]) != len(h8["depart"]) or not np.array_equal(other["from"], h8["from"])
     s = gridcity.Demand(edges, gridcity.VARIANTS["sparse"], 7).hour(8)
     assert np.all(edges.arterial[s["from"]]) and np.all(edges.arterial[s["to"]])
 
