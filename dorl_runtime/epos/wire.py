@@ -86,6 +86,8 @@ def encode_vector(v: np.ndarray) -> list:
 
 def encode(msg: Message, *, vector: list | None = None) -> bytes:
     """Bytes of one message; pass `vector=encode_vector(...)` to reuse an encoded response."""
+    if not isinstance(msg, (Up, Down)):
+        raise TypeError(f"not an EPOS message: {type(msg).__name__}")
     vec = encode_vector(msg.response) if vector is None else vector
     head = [VERSION, None, msg.run, msg.epoch, msg.iteration, msg.sender]
     if isinstance(msg, Up):
@@ -183,7 +185,7 @@ def decode(data: bytes) -> Message:
         raise WireError(f"expected bytes, got {type(data).__name__}")
     try:
         obj = msgpack.unpackb(bytes(data), raw=False, use_list=True, strict_map_key=True,
-                              max_bin_len=8 * MAX_DIM, max_array_len=64, max_map_len=0, max_str_len=0)
+                              max_bin_len=8 * MAX_DIM, max_array_len=64, max_map_len=0, max_str_len=64)
     except Exception as err:  # msgpack raises several unrelated types for garbage
         raise WireError(f"not a msgpack message: {err}") from None
     if not isinstance(obj, list) or len(obj) < 6:
