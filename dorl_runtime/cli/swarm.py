@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 
 
@@ -64,6 +65,10 @@ def _agents_of(dataset: str, n: int | None) -> list[int]:
     return ids
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
 def run_up(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -95,6 +100,10 @@ def run_up(args: argparse.Namespace) -> int:
         netns=args.netns, mode="all-to-all" if args.all_to_all else "tree", lease_ms=args.lease_ms,
         epos_timeout_s=args.epos_timeout, run_timeout_s=args.run_timeout, log_dir=args.log_dir,
     )
+    # Ctrl-C and SIGTERM both stop the swarm cleanly, even when this process was started
+    # with SIGINT ignored (a background job of a non-interactive shell inherits that).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         reports = asyncio.run(swarm_up(spec, args.runs))
     except SwarmError as err:

@@ -127,6 +127,16 @@ class RunReport:
         }
 
 
+async def _get(q: asyncio.Queue, timeout: float):
+    """The next item, or None after `timeout`. Not `wait_for`: on 3.11 it can swallow a
+    cancellation (Ctrl-C) that arrives as the item does, and reports arrive all the time."""
+    try:
+        async with asyncio.timeout(timeout):
+            return await q.get()
+    except TimeoutError:
+        return None
+
+
 def _diffs(ts: list[float]) -> list[float]:
     return [b - a for a, b in zip(ts, ts[1:])]
 
@@ -256,9 +266,7 @@ class Swarm:
                                      f"have another view; exited: {dead[:10]}")
                 if not any(a in self.views for a in agents):
                     self.ctl({"cmd": "status"})  # agents that started before our subscriber
-                try:
-                    await asyncio.wait_for(q.get(), min(left, 1.0))
-                except TimeoutError:
+                if await _get(q, min(left, 1.0)) is None:
                     self.ctl({"cmd": "status"})
         finally:
             self.unlisten(q)
@@ -363,9 +371,8 @@ class Swarm:
                     break
                 if meter is not None:
                     meter.poll()
-                try:
-                    ev = await asyncio.wait_for(q.get(), min(left, 0.25))
-                except TimeoutError:
+                ev = await _get(q, min(left, 0.25))
+                if ev is None:
                     continue
                 if ev.get("run") != run:
                     continue

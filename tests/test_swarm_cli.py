@@ -1,0 +1,113 @@
+"""`dorl swarm up` as a user runs it: JSON output, bad input, and no orphan after Ctrl-C or a
+SIGKILLed orchestrator."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from dorl_runtime.swarm.procs import dorl_command
+from dorl_runtime.swarm.synthetic import write_dataset
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _processes_mentioning(marker: str) -> list[int]:
+    """Pids whose command line contains `marker` (the test's unique dataset path)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().split()[2]
+        except OSError:
+            continue
+        if marker in cmd and state != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def _wait_gone(marker: str, timeout: float = 15.0) -> list[int]:
+    deadline = time.monotonic() + timeout
+    left = _processes_mentioning(marker)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)  # polling the process table: there is no event for "someone else exited"
+        left = _processes_mentioning(marker)
+    return left
+
+
+def test_swarm_up_json(tmp_path):
+    ds = write_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
+    res = subprocess.run(
+        dorl_command("swarm", "up", "--dataset", str(ds), "--iterations", "6", "--runs", "2", "--json"),
+        capture_output=True, text=True, timeout=90,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout)
+    assert out["agents"] == 4 and len(out["runs"]) == 2
+    for run in out["runs"]:
+        assert run["completed"]
+        assert len(run["global_cost"]) == 6 and len(run["selected"]) == 6
+        assert run["messages"] == 2 * 3 * 6
+        assert run["wire_bytes"]["total"] > 0 and run["wall_s"] > 0
+        assert set(run["final"]) == {"0", "1", "2", "3"}
+    assert _processes_mentioning(str(ds)) == []
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--dataset", "/nonexistent"], "not a folder"),
+        (["--runs", "0"], "--runs"),
+        (["--agents", "99"], "the dataset has 2 agents"),
+        (["--global-cost", "nope"], "global_cost"),
+        (["--faults", "/nonexistent.toml"], "cannot read fault plan"),
+    ],
+)
+def test_swarm_up_refuses_bad_input(tmp_path, args, words):
+    ds = write_dataset(tmp_path / "ds", agents=2, plans=2, dim=8)
+    argv = ["swarm", "up"] + (args if "--dataset" in args else ["--dataset", str(ds)] + args)
+    res = subprocess.run(dorl_command(*argv), capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2, res.stderr
+    assert words in res.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_no_orphans_when_the_orchestrator_stops(tmp_path, sig):
+    # GIVEN a swarm in the middle of a very long run
+    ds = write_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    proc = subprocess.Popen(
+        dorl_command("swarm", "up", "--dataset", str(ds), "--iterations", "1000000", "--log-dir", str(logs)),
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            ups = [p for p in logs.glob("agent-*.log") if b"agent up" in p.read_bytes()]
+            if len(ups) == 4 and len(_processes_mentioning(str(ds))) >= 5:
+                break
+            time.sleep(0.1)  # waiting on other processes' logs: no event to wait on
+        else:
+            pytest.fail("the swarm did not start")
+        # WHEN the orchestrator gets Ctrl-C, or is killed outright
+        proc.send_signal(sig)
+        proc.wait(timeout=30)
+        # THEN no router or agent process is left behind
+        assert _wait_gone(str(ds)) == []
+        if sig == signal.SIGINT:
+            assert proc.returncode == 130
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        for pid in _processes_mentioning(str(ds)):
+            os.kill(pid, signal.SIGKILL)
