@@ -1,0 +1,78 @@
+"""Agents on their own network hosts (Linux network namespaces joined by veth links): traffic
+really crosses interfaces, a cut link is a real partition, and bytes are read off the links."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+
+import pytest
+
+from dorl_runtime.epos.problem import EposConfig
+from dorl_runtime.swarm.faults import parse_plan
+from dorl_runtime.swarm.netns import Topology, netem_available, netns_supported
+from dorl_runtime.swarm.orchestrator import Swarm, SwarmSpec
+from dorl_runtime.swarm.synthetic import write_dataset
+
+pytestmark = [
+    pytest.mark.timeout(150),
+    pytest.mark.skipif(not netns_supported(), reason="needs root and `ip netns` (network namespaces)"),
+]
+AGENTS = 5
+
+
+def _leftover_namespaces(tag: str) -> list[str]:
+    out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    return [l for l in out.splitlines() if l.startswith(f"dr{tag}")]
+
+
+def test_topology_links_and_cleanup():
+    with Topology([0, 7]) as topo:
+        tag = topo.tag
+        a = topo.links[7]
+        # the agent's namespace reaches the router's address over its veth, and only that
+        res = subprocess.run(["ip", "netns", "exec", a.netns, "ip", "-br", "addr", "show", "eth0"],
+                             capture_output=True, text=True, check=True)
+        assert a.agent_addr in res.stdout
+        assert set(topo.link_bytes()) == {0, 7}
+    assert _leftover_namespaces(tag) == []
+
+
+def test_partition_and_heal_during_a_run(tmp_path):
+    # GIVEN five agents, each on its own namespace, and a plan that cuts agent 1 off for 2 s
+    ds = write_dataset(tmp_path / "ds", agents=AGENTS, plans=8, dim=64, seed=2)
+    plan = parse_plan({"fault": [{"action": "partition", "at_s": 0.3, "agents": [1], "duration_s": 2.0}]},
+                      list(range(AGENTS)))
+    cfg = EposConfig(iterations=300, seed=4, timeout=1.0)
+    spec = SwarmSpec(str(ds), list(range(AGENTS)), cfg, faults=plan, run_timeout_s=60)
+
+    async def go():
+        async with Swarm(spec) as sw:
+            tag = sw.topology.tag
+            return tag, await sw.run(), await sw.run()
+
+    tag, first, second = asyncio.run(go())
+    # THEN the four others finish the run without it, after about one lease
+    assert first.completed and first.survivors == [0, 2, 3, 4]
+    rec = first.faults[0]
+    assert rec.detect_s is not None and 0.3 < rec.detect_s < 5
+    # AND the healed agent is back for the next run, whose bytes were counted on the veths
+    assert second.completed and second.survivors == list(range(AGENTS))
+    assert second.wire_bytes["source"] == "veth"
+    assert second.wire_bytes["total"] > second.bytes
+    assert _leftover_namespaces(tag) == []
+
+
+@pytest.mark.skipif(netem_available(), reason="this kernel has netem: delay and loss are applied")
+def test_delay_without_netem_is_reported_not_fatal(tmp_path):
+    ds = write_dataset(tmp_path / "ds", agents=3, plans=4, dim=16)
+    plan = parse_plan({"fault": [{"action": "delay", "at_s": 0.0, "agents": [1], "delay_ms": 20}]}, [0, 1, 2])
+    spec = SwarmSpec(str(ds), [0, 1, 2], EposConfig(iterations=20, timeout=1.0), faults=plan)
+
+    async def go():
+        async with Swarm(spec) as sw:
+            return await sw.run()
+
+    report = asyncio.run(go())
+    assert report.completed
+    assert "netem" in (report.faults[0].skipped or "")
