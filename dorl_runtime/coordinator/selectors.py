@@ -51,7 +51,9 @@ def make_selector(name: str) -> PlanSelector:
             from dorl_runtime.epos.selector import EposSelector
         except ImportError as err:
             raise SelectorUnavailable(f"the EPOS selector is not available ({err})") from None
-        return EposSelector()
+        # bytes are measured for the communication-cost study, not needed to select; skipping the
+        # encoding makes a selection several times cheaper
+        return EposSelector(measure_bytes=False)
     if name == "sequential-greedy":
         return SequentialGreedySelector()
     return RandomSelector()

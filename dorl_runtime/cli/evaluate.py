@@ -1,0 +1,77 @@
+"""`dorl evaluate`: a method on the evaluation split, every SPEC §2 metric as mean ± std over seeds."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from dorl_runtime.cli.options import add_config_options, config_from_args
+from dorl_runtime.logs import get_logger
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from dorl_runtime.coordinator.methods import EVAL_METHODS
+
+    listed = "; ".join(f"{m.name}: {m.description}" for m in EVAL_METHODS.values())
+    p = sub.add_parser(
+        "evaluate",
+        help="Evaluate a method (do-rl, epos, greedy) on the evaluation split over several seeds.",
+        description="Runs one episode per seed 0..K-1 on the evaluation split (the last 20%% of the "
+        f"testbed's periods) and prints every metric's mean and std over seeds. Methods: {listed}. "
+        "Without --checkpoint, do-rl uses the policy shipped with the package.",
+    )
+    p.add_argument("--method", required=True, help="do-rl, epos or greedy.")
+    p.add_argument("--checkpoint", default=None, metavar="F", help="A policy .npz, or a `dorl train` run folder.")
+    p.add_argument("--testbed", default=None, help="dense, sparse or an .npz path (default dense).")
+    p.add_argument("--drones", type=int, default=None, help="Drones U (default 16).")
+    p.add_argument("--periods", type=int, default=None, help="Periods T per episode (default 8).")
+    p.add_argument("--seeds", type=int, default=5, metavar="K", help="Episodes, seeds 0..K-1 (default 5).")
+    p.add_argument(
+        "--selector", default="auto", choices=["auto", "epos", "sequential-greedy", "random"],
+        help="Plan selector for do-rl (auto: EPOS when installed).",
+    )
+    p.add_argument("--json", action="store_true", help="Print one JSON object {method, seeds, metrics}.")
+    add_config_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.coordinator.methods import EVAL_METHODS, EvalRequest, MethodError, evaluate
+    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+    from dorl_runtime.coordinator.selectors import SelectorUnavailable
+    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
+    from dorl_runtime.env.world import WorldError
+
+    if args.method not in EVAL_METHODS:
+        raise UserError(f"unknown method {args.method!r}; choose one of {', '.join(EVAL_METHODS)}")
+    if args.seeds < 1:
+        raise UserError(f"--seeds {args.seeds}: need at least 1 seed")
+    if args.checkpoint and not EVAL_METHODS[args.method].uses_checkpoint:
+        raise UserError(f"--checkpoint: the {args.method} method does not learn, it takes no checkpoint")
+    cfg = config_from_args(args, drones=args.drones, periods=args.periods, testbed=args.testbed)
+    log = get_logger("evaluate")
+    log.info("evaluating", method=args.method, seeds=args.seeds, drones=cfg.drones, periods=cfg.periods,
+             testbed=cfg.testbed)
+    try:
+        tb = load_testbed(cfg.testbed)
+        req = EvalRequest(cfg=cfg, values=tb.values, seeds=tuple(range(args.seeds)),
+                          checkpoint=Path(args.checkpoint) if args.checkpoint else None, selector=args.selector)
+        out = evaluate(args.method, req)
+    except (TestbedError, WorldError, PolicyFileError, MethodError, SelectorUnavailable) as err:
+        raise UserError(str(err)) from None
+    if args.json:
+        print(json.dumps({"method": out["method"], "seeds": out["seeds"], "metrics": out["metrics"]}, indent=2))
+        return 0
+    table = Table(title=f"{args.method} on the {cfg.testbed} testbed, eval split: {cfg.drones} drones, "
+                        f"{cfg.periods} periods, {out['seeds']} seeds (mean ± std)")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for name, ms in out["metrics"].items():
+        table.add_row(name, f"{ms['mean']:.4f} ± {ms['std']:.4f}")
+    Console().print(table)
+    return 0
