@@ -14,9 +14,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("agent", help="Run one agent process (one drone) of a swarm.")
     p.add_argument(
         "--id", required=True,
-        help="Agent id: a non-negative integer (its dataset file agent_<id>.plans), or 'auto' "
-        "for the trailing number of the host name (Kubernetes StatefulSet pods: name-0, name-1, ...).",
+        help="Agent id: a non-negative integer (its dataset file agent_<id>.plans), or 'auto': "
+        "$DORL_AGENT_ID, else the trailing number of the host name (Kubernetes StatefulSet pods "
+        "name-0, name-1, ...), else of the name the host's address resolves to (Compose replicas "
+        "project-agent-1, -2, ...).",
     )
+    p.add_argument("--id-offset", type=int, default=0,
+                   help="Added to an 'auto' id (Compose numbers replicas from 1: use -1).")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", required=True,
                    help="Router endpoint, e.g. tcp/router:7447 (repeatable for several routers).")
     p.add_argument("--swarm", default="default", help="Swarm name: the key prefix dorl/<swarm>/.")
@@ -33,15 +37,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def resolve_id(text: str) -> int:
+def _auto_id() -> str | None:
+    if os.environ.get("DORL_AGENT_ID", "").isdigit():
+        return os.environ["DORL_AGENT_ID"]
+    host = os.environ.get("HOSTNAME") or socket.gethostname()
+    m = re.search(r"-(\d+)$", host)
+    if m:
+        return m.group(1)
+    try:  # Compose: the container's address resolves to <project>-<service>-<index>.<network>
+        name = socket.gethostbyaddr(socket.gethostbyname(host))[0].split(".")[0]
+    except OSError:
+        return None
+    m = re.search(r"-(\d+)$", name)
+    return m.group(1) if m else None
+
+
+def resolve_id(text: str, offset: int = 0) -> int:
     from dorl_runtime.cli.main import UserError
 
     if text == "auto":
-        host = os.environ.get("HOSTNAME") or socket.gethostname()
-        m = re.search(r"(\d+)$", host)
-        if not m:
-            raise UserError(f"--id auto: host name {host!r} does not end in a number")
-        text = m.group(1)
+        found = _auto_id()
+        if found is None:
+            raise UserError("--id auto: no DORL_AGENT_ID and no number at the end of the host name")
+        text = str(int(found) + offset)
     if not text.isdigit() or len(text) > 9:
         raise UserError(f"--id {text!r}: must be a non-negative integer below 10^9 (or 'auto')")
     return int(text)
@@ -56,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     from dorl_runtime.agent.zconf import ZenohOptions
     from dorl_runtime.cli.main import UserError
 
-    agent = resolve_id(args.id)
+    agent = resolve_id(args.id, args.id_offset)
     try:
         check_name("swarm name", args.swarm)
         zopts = ZenohOptions(

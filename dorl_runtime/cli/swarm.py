@@ -46,6 +46,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_epos_options(up)
     up.set_defaults(func=run_up)
 
+    rn = ssub.add_parser("run", help="Trigger EPOS runs on a swarm that already runs (containers, machines).")
+    rn.add_argument("--connect", required=True, metavar="ENDPOINT", help="The swarm's router, e.g. tcp/router:7447.")
+    rn.add_argument("--swarm", default="default", help="Swarm name (the agents' --swarm).")
+    rn.add_argument("--agents", type=int, required=True, help="Wait for agents 0..N-1 to form the tree.")
+    rn.add_argument("--runs", type=int, default=1, help="EPOS runs to trigger (default 1).")
+    rn.add_argument("--ready-timeout", type=float, default=300.0, help="Bound on waiting for the agents, seconds.")
+    rn.add_argument("--run-timeout", type=float, default=120.0, help="Bound on one run, seconds.")
+    rn.add_argument("--epos-timeout", type=float, default=1.0, help="Seconds before an EPOS resend.")
+    rn.add_argument("--json", action="store_true", help="Print one JSON object with every run's report.")
+    from dorl_runtime.cli.zenoh_opts import add_auth_options
+
+    add_auth_options(rn)
+    add_epos_options(rn)
+    rn.set_defaults(func=run_remote)
+
 
 def _agents_of(dataset: str, n: int | None) -> list[int]:
     from pathlib import Path
@@ -63,6 +78,49 @@ def _agents_of(dataset: str, n: int | None) -> list[int]:
             raise UserError(f"--agents {n}: the dataset has {len(ids)} agents")
         ids = ids[:n]
     return ids
+
+
+def run_remote(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from dorl_runtime.agent.keys import check_name
+    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.zenoh_opts import credentials_from_args
+    from dorl_runtime.epos.problem import EposConfig
+    from dorl_runtime.swarm.orchestrator import SwarmError, SwarmSpec, swarm_up
+    from dorl_runtime.swarm.report import render_text
+
+    if args.agents < 1 or args.runs < 1:
+        raise UserError("--agents and --runs must be >= 1")
+    try:
+        check_name("swarm name", args.swarm)
+        epos = EposConfig(
+            global_cost=args.global_cost, local_cost=args.local_cost, alpha=args.alpha, beta=args.beta,
+            iterations=args.iterations, children=args.children, seed=args.seed, timeout=args.epos_timeout,
+        )
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    spec = SwarmSpec(
+        dataset="", agents=list(range(args.agents)), epos=epos, swarm=args.swarm, connect=args.connect,
+        credentials=credentials_from_args(args), lease_ms=args.lease_ms,
+        ready_timeout_s=args.ready_timeout, run_timeout_s=args.run_timeout, epos_timeout_s=args.epos_timeout,
+    )
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _terminate)
+    try:
+        reports = asyncio.run(swarm_up(spec, args.runs))
+    except SwarmError as err:
+        raise UserError(str(err)) from None
+    except Exception as err:
+        if type(err).__name__ == "ZError":
+            raise UserError(f"cannot reach the swarm at {args.connect}: {err}") from None
+        raise
+    if args.json:
+        print(json.dumps({"swarm": spec.swarm, "agents": args.agents, "mode": "tree",
+                          "runs": [r.to_json() for r in reports]}))
+    else:
+        render_text(reports, spec, sys.stdout)
+    return 0 if all(r.completed for r in reports) else 1
 
 
 def _terminate(signum, frame):

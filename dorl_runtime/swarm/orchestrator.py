@@ -65,6 +65,10 @@ class SwarmSpec:
     run_timeout_s: float = 120.0
     log_dir: str | None = None
     swarm: str = field(default_factory=lambda: f"s{secrets.token_hex(4)}")
+    # Set both to drive a swarm that already runs elsewhere (`dorl swarm run`): no processes
+    # are started, faults and wire-byte counters are not available.
+    connect: str | None = None
+    credentials: Credentials | None = None
 
 
 @dataclass
@@ -147,7 +151,7 @@ class Swarm:
     def __init__(self, spec: SwarmSpec) -> None:
         self.spec = spec
         self.keys = Keys(spec.swarm)
-        self.creds = Credentials("dorl", secrets.token_urlsafe(18))
+        self.creds = spec.credentials or Credentials("dorl", secrets.token_urlsafe(18))
         self._tmp = tempfile.mkdtemp(prefix=f"dorl-{spec.swarm}-")
         self.children = Children(log_dir=spec.log_dir or self._tmp)
         self.topology = None
@@ -182,6 +186,9 @@ class Swarm:
 
     async def _start(self) -> None:
         spec = self.spec
+        if spec.connect is not None:
+            await self._attach()
+            return
         needs_netns = spec.netns or (spec.faults is not None and spec.faults.needs_netns)
         if needs_netns:
             from dorl_runtime.swarm.netns import Topology
@@ -206,6 +213,21 @@ class Swarm:
             mode="client", connect=(f"unixsock-stream/{self.socket_path}",), lease_ms=spec.lease_ms,
             credentials=self.creds,
         ))
+        self._subscribe()
+        for a in spec.agents:
+            self.spawn_agent(a)
+        await self.wait_formed(spec.agents, spec.ready_timeout_s)
+
+    async def _attach(self) -> None:
+        """Join a running swarm as an observer and wait until its agents form the tree."""
+        self.session = open_session(ZenohOptions(
+            mode="client", connect=(self.spec.connect,), lease_ms=self.spec.lease_ms,
+            credentials=self.spec.credentials,
+        ))
+        self._subscribe()
+        await self.wait_formed(self.spec.agents, self.spec.ready_timeout_s)
+
+    def _subscribe(self) -> None:
         loop = asyncio.get_running_loop()
 
         def on_report(sample) -> None:
@@ -216,9 +238,6 @@ class Swarm:
 
         self._subs.append(self.session.declare_subscriber(self.keys.report_all, on_report))
         self._pump = asyncio.create_task(self._pump_reports())
-        for a in spec.agents:
-            self.spawn_agent(a)
-        await self.wait_formed(spec.agents, spec.ready_timeout_s)
 
     async def _wait_router(self, router: Child) -> None:
         loop = asyncio.get_running_loop()
@@ -305,6 +324,8 @@ class Swarm:
     # --- runs -----------------------------------------------------------------------------------
 
     def alive_agents(self) -> list[int]:
+        if self.spec.connect is not None:
+            return list(self.spec.agents)
         out = []
         for a in self.spec.agents:
             c = self.children.get(f"agent-{a}")
@@ -328,7 +349,7 @@ class Swarm:
         link0 = None
         if self.topology is not None:
             link0 = self.topology.link_bytes()
-        else:
+        elif self.spec.connect is None:
             meter = TcpMeter(self.port)
             meter.start()
         q = self.listen()
@@ -534,7 +555,7 @@ class Swarm:
     # --- shutdown -------------------------------------------------------------------------------
 
     async def _stop(self) -> None:
-        if self.session is not None:
+        if self.session is not None and self.spec.connect is None:
             try:
                 self.ctl({"cmd": "stop"})
             except Exception:
