@@ -41,6 +41,14 @@ def test_save_load_round_trip(tmp_path):
     assert [p.name for p in path.parent.iterdir()] == ["t.npz"]  # no temp file left behind
 
 
+def test_hand_made_testbed_without_entries(tmp_path):
+    tb = Testbed(values=np.ones((2, 4, 30), dtype=np.int32), rows=2, cols=2, cell_m=100.0)
+    save_testbed(tmp_path / "hand.npz", tb)
+    back = load_testbed(tmp_path / "hand.npz")
+    assert back.values.sum() == 240 and back.entries.size == 0
+    assert testbed_info(back)["vehicles_per_hour"] is None
+
+
 def test_save_refuses_counts_beyond_uint16(tmp_path):
     v = np.zeros((1, 1, 30), dtype=np.int64)
     v[0, 0, 0] = 70_000

@@ -137,7 +137,8 @@ def run_info(args: argparse.Namespace) -> int:
           f"{tb.cell_m:g} m) × {info['shape'][2]} slots = {info['hours']:g} h from {prov.get('start_clock', '?')}")
     print(f"source         {prov.get('source')}" + (f" ({prov['variant']})" if prov.get("variant") else ""))
     print(f"window         origin {w.get('origin')} size {w.get('size')} m")
-    print(f"vehicles/hour  {info['vehicles_per_hour']:g} entering the window")
+    vph = info["vehicles_per_hour"]
+    print(f"vehicles/hour  {'not recorded' if vph is None else f'{vph:g}'} entering the window")
     print(f"total          {info['total']} vehicle-cell-minutes; busiest cell {info['busiest_cell']['index']} "
           f"(row {info['busiest_cell']['row']}, col {info['busiest_cell']['col']}) with {info['busiest_cell']['total']}")
     pp = info["per_period"]

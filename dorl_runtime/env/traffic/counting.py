@@ -211,6 +211,8 @@ def count_vehicles(
         except (libsumo.TraCIException, libsumo.FatalTraCIError) as err:
             detail = _sumo_errors(error_log) or str(err)
             raise TestbedError(f"{label}: SUMO failed at simulated second {step * step_length:g}: {detail}") from None
+            if bar and not emptied:
+                bar.update(task, completed=math.ceil(total_steps / steps_per_min))
         finally:
             if bar:
                 bar.stop()

@@ -3,6 +3,7 @@
 On disk a testbed is one `.npz` (numpy, no pickles) with
   values      uint16 (periods, cells, slots): distinct vehicles in cell n during minute s of period t
   entries     int32 (minutes,): distinct vehicles that entered the window during each minute
+              (empty for a testbed made by hand: vehicles_per_hour is then unknown)
   grid        int64 [rows, cols]
   cell_m      float64 scalar
   provenance  a JSON string (scenario, window, seed, SUMO version, build command, ...)
@@ -128,11 +129,9 @@ def load_testbed(name_or_path: str | os.PathLike) -> Testbed:
         )
     if not np.issubdtype(values.dtype, np.integer):
         raise TestbedError(f"testbed {label}: values must be integer counts, got dtype {values.dtype}")
-    if entries.ndim != 1 or entries.shape[0] < values.shape[0] * SLOTS:
-        raise TestbedError(
-            f"testbed {label}: 'entries' has shape {list(entries.shape)}, expected at least "
-            f"{values.shape[0] * SLOTS} minutes"
-        )
+    if entries.ndim != 1 or not np.issubdtype(entries.dtype, np.integer):
+        raise TestbedError(f"testbed {label}: 'entries' must be a 1-D integer array per minute, "
+                           f"got shape {list(entries.shape)} dtype {entries.dtype}")
     if not (cell_m > 0):
         raise TestbedError(f"testbed {label}: cell size {cell_m} m is not positive")
     return Testbed(values=values, rows=rows, cols=cols, cell_m=cell_m, provenance=provenance, entries=entries)
@@ -174,9 +173,11 @@ def _umask() -> int:
     return mask
 
 
-def vehicles_per_hour(tb: Testbed) -> float:
-    """Mean distinct vehicles entering the window per hour over the testbed's horizon."""
+def vehicles_per_hour(tb: Testbed) -> float | None:
+    """Mean distinct vehicles entering the window per hour over the horizon (None: not recorded)."""
     minutes = tb.periods * tb.slots
+    if tb.entries.shape[0] < minutes:  # a testbed made by hand, not by a build
+        return None
     return float(tb.entries[:minutes].sum()) * 60.0 / minutes
 
 
@@ -185,13 +186,14 @@ def testbed_info(tb: Testbed) -> dict:
     per_cell = tb.values.sum(axis=(0, 2))
     busiest = int(per_cell.argmax())
     per_period = tb.values.sum(axis=(1, 2))
+    vph = vehicles_per_hour(tb)
     return {
         "shape": [tb.periods, tb.cells, tb.slots],
         "rows": tb.rows,
         "cols": tb.cols,
         "cell_m": tb.cell_m,
         "hours": tb.periods * tb.slots / 60.0,
-        "vehicles_per_hour": round(vehicles_per_hour(tb), 1),
+        "vehicles_per_hour": None if vph is None else round(vph, 1),
         "total": int(tb.values.sum()),
         "per_period": [int(x) for x in per_period],
         "busiest_cell": {
