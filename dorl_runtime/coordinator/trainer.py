@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import pickle
 import tempfile
 import time
 import zipfile
@@ -85,7 +86,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{p}: no checkpoint there (train without --resume first, or point at the run folder)")
     try:
         state = torch.load(p, map_location="cpu", weights_only=True)
-    except (RuntimeError, OSError, EOFError, zipfile.BadZipFile, ValueError) as err:
+    except (RuntimeError, OSError, EOFError, zipfile.BadZipFile, ValueError, pickle.UnpicklingError) as err:
         raise CheckpointError(f"{p}: not a readable training checkpoint ({str(err).splitlines()[0]})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{p}: not a dorl training checkpoint (a policy .npz is loaded with --checkpoint instead)")
