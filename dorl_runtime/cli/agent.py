@@ -52,16 +52,22 @@ def _auto_id() -> str | None:
     return m.group(1) if m else None
 
 
-def resolve_id(text: str, offset: int = 0) -> int:
+def _user_error(message: str) -> Exception:
+    # Imported only on the error path: dorl_runtime.cli.main pulls in the scenario
+    # configuration (pydantic, yaml), which an agent process does not need (memory).
     from dorl_runtime.cli.main import UserError
 
+    return UserError(message)
+
+
+def resolve_id(text: str, offset: int = 0) -> int:
     if text == "auto":
         found = _auto_id()
         if found is None:
-            raise UserError("--id auto: no DORL_AGENT_ID and no number at the end of the host name")
+            raise _user_error("--id auto: no DORL_AGENT_ID and no number at the end of the host name")
         text = str(int(found) + offset)
     if not text.isdigit() or len(text) > 9:
-        raise UserError(f"--id {text!r}: must be a non-negative integer below 10^9 (or 'auto')")
+        raise _user_error(f"--id {text!r}: must be a non-negative integer below 10^9 (or 'auto')")
     return int(text)
 
 
@@ -72,7 +78,6 @@ def run(args: argparse.Namespace) -> int:
     from dorl_runtime.agent.process import AgentOptions, run_agent
     from dorl_runtime.agent.runtime import AgentData
     from dorl_runtime.agent.zconf import ZenohOptions
-    from dorl_runtime.cli.main import UserError
 
     agent = resolve_id(args.id, args.id_offset)
     try:
@@ -84,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         )
         data = AgentData.from_dataset(args.dataset, agent, args.plans)
     except (ValueError, OSError) as err:  # DatasetError is a ValueError
-        raise UserError(str(err)) from None
+        raise _user_error(str(err)) from None
     opts = AgentOptions(
         agent=agent, swarm=args.swarm, zenoh=zopts, dataset=args.dataset, max_plans=args.plans,
         incarnation=args.incarnation, epos_timeout_s=args.epos_timeout,
@@ -93,5 +98,29 @@ def run(args: argparse.Namespace) -> int:
         return asyncio.run(run_agent(opts, data))
     except Exception as err:
         if type(err).__name__ == "ZError":  # cannot reach the router, or refused by it
-            raise UserError(f"agent {agent}: cannot join the swarm: {err}") from None
+            raise _user_error(f"agent {agent}: cannot join the swarm: {err}") from None
+        raise
+
+
+def main_standalone(argv=None) -> int:
+    """`python -m dorl_runtime.agent ...`: the agent without the rest of the CLI (smaller RSS)."""
+    import sys
+
+    from dorl_runtime.logs import configure_logging
+
+    parser = argparse.ArgumentParser(prog="python -m dorl_runtime.agent")
+    parser.add_argument("--log-json", action="store_true")
+    parser.add_argument("--log-level", default="info")
+    sub = parser.add_subparsers(dest="command", required=True)
+    register(sub)
+    args = parser.parse_args(["agent", *(sys.argv[1:] if argv is None else argv)])
+    configure_logging(args.log_json, args.log_level)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as err:
+        if type(err).__name__ in ("UserError", "ConfigError"):
+            print(f"dorl agent: error: {err}", file=sys.stderr)
+            return 2
         raise

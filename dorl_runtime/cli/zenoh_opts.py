@@ -22,11 +22,11 @@ def add_auth_options(p: argparse.ArgumentParser) -> None:
 
 
 def credentials_from_args(args: argparse.Namespace) -> Credentials | None:
-    from dorl_runtime.cli.main import UserError
-
     try:
         return Credentials.from_sources(args.user, args.password, args.password_file)
     except (ValueError, OSError) as err:
+        from dorl_runtime.cli.main import UserError  # only on the error path (agent memory)
+
         raise UserError(f"credentials: {err}") from None
 
 

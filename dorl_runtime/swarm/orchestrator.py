@@ -19,6 +19,7 @@ import asyncio
 import os
 import secrets
 import shutil
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -252,11 +253,12 @@ class Swarm:
             endpoint = f"tcp/{self.topology.links[agent].router_addr}:{self.port}"
         else:
             endpoint = f"tcp/127.0.0.1:{self.port}"
-        argv = dorl_command(
-            "agent", "--id", str(agent), "--swarm", spec.swarm, "--connect", endpoint,
+        # The lean entry point: same options as `dorl agent`, without the rest of the CLI.
+        argv = [
+            sys.executable, "-m", "dorl_runtime.agent", "--id", str(agent), "--swarm", spec.swarm, "--connect", endpoint,
             "--dataset", str(spec.dataset), "--lease-ms", str(spec.lease_ms),
             "--epos-timeout", str(spec.epos_timeout_s),
-        )
+        ]
         if spec.max_plans is not None:
             argv += ["--plans", str(spec.max_plans)]
         return argv

@@ -1,0 +1,211 @@
+"""Swarm figures on this machine: EPOS iteration latency with 16 and 64 agent processes against
+a bound from a measured one-hop round trip, messages and bytes per iteration (tree against
+all-to-all), and memory per agent process. Prints figures; asserts nothing.
+
+    python3 benchmarks/bench_swarm.py            # 16 and 64 agents
+    python3 benchmarks/bench_swarm.py --agents 16 --iterations 40
+
+The one-hop figure is a ping-pong between two agent-like processes over the same router, with
+the agents' Zenoh settings and asyncio bridge: half its round trip is what one EPOS message
+costs from put to handler. An iteration needs 2 × depth such hops (up the tree, then down).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from dorl_runtime.agent.zconf import ZenohOptions, open_session  # noqa: E402
+from dorl_runtime.epos.problem import EposConfig  # noqa: E402
+from dorl_runtime.swarm.orchestrator import Swarm, SwarmSpec  # noqa: E402
+from dorl_runtime.swarm.procs import Children  # noqa: E402
+from dorl_runtime.swarm.synthetic import write_dataset  # noqa: E402
+
+
+def _echo(endpoint: str, user: str, password: str) -> None:
+    """Child process: answer every ping on bench/ping with a pong, through an asyncio loop."""
+    from dorl_runtime.agent.zconf import Credentials
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        q: asyncio.Queue = asyncio.Queue()
+        opts = ZenohOptions(mode="client", connect=(endpoint,), credentials=Credentials(user, password))
+        with open_session(opts) as s:
+            import zenoh
+
+            sub = s.declare_subscriber(
+                "dorl/bench/ping", lambda smp: loop.call_soon_threadsafe(q.put_nowait, bytes(smp.payload.to_bytes())))
+            print("ready", flush=True)
+            try:
+                while True:
+                    p = await q.get()
+                    if p == b"stop":
+                        break
+                    s.put("dorl/bench/pong", p, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            finally:
+                sub.undeclare()
+
+    asyncio.run(main())
+
+
+async def one_hop_s(sw: Swarm, rounds: int = 300) -> float:
+    """Median one-way time agent → router → agent (half a ping-pong between two processes)."""
+    import subprocess
+
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{sw.port}"
+    kids = Children()
+    echo = kids.spawn("echo", [sys.executable, __file__, "--echo", endpoint, sw.creds.user, sw.creds.password],
+                      env=dict(os.environ), stdout=subprocess.PIPE)
+    try:
+        assert echo.proc.stdout.readline().startswith(b"ready")
+        loop = asyncio.get_running_loop()
+        q: asyncio.Queue = asyncio.Queue()
+        opts = ZenohOptions(mode="client", connect=(endpoint,), credentials=sw.creds)
+        with open_session(opts) as s:
+            sub = s.declare_subscriber(
+                "dorl/bench/pong", lambda smp: loop.call_soon_threadsafe(q.put_nowait, bytes(smp.payload.to_bytes())))
+            try:
+                rtts = []
+                payload = b"x" * 300  # about one EPOS message
+                for i in range(rounds + 20):
+                    t0 = time.perf_counter()
+                    s.put("dorl/bench/ping", payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+                    async with asyncio.timeout(5):
+                        await q.get()
+                    if i >= 20:  # warm-up
+                        rtts.append(time.perf_counter() - t0)
+                s.put("dorl/bench/ping", b"stop")
+            finally:
+                sub.undeclare()
+        return statistics.median(rtts) / 2
+    finally:
+        kids.stop_all()
+
+
+def tree_depth(agents: int, children: int = 2) -> int:
+    levels, size, width = 0, 0, 1
+    while size < agents:
+        size += width
+        width *= children
+        levels += 1
+    return levels - 1
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def compute_step_s(dataset: Path, iterations: int) -> float:
+    """Time one agent core spends per iteration (in-process engine, no network, no encoding)."""
+    from dorl_runtime.epos.dataset import read_dataset
+    from dorl_runtime.epos.engine import run_cores
+
+    problem = read_dataset(dataset).problem()
+    cfg = EposConfig(iterations=iterations, seed=1)
+    run_cores(problem, cfg, encode=False)
+    t0 = time.perf_counter()
+    run_cores(problem, cfg, encode=False)
+    return (time.perf_counter() - t0) / (iterations * problem.agents)
+
+
+def compute_bound_s(agents: int, step_s: float, hop_s: float, cpus: int, children: int = 2) -> float:
+    """Communication bound plus compute: each tree level's cores share the machine's CPUs."""
+    from dorl_runtime.epos.tree import depth_levels
+
+    levels = depth_levels(agents, children)
+    compute = sum(math.ceil(len(lv) / cpus) * step_s for lv in levels)
+    return compute + 2 * (len(levels) - 1) * hop_s
+
+
+async def bench(agents: int, iterations: int, dataset: Path) -> dict:
+    cfg = EposConfig(iterations=iterations, seed=1, timeout=2.0)
+    out: dict = {"agents": agents, "depth": tree_depth(agents)}
+    t0 = time.perf_counter()
+    spec = SwarmSpec(str(dataset), list(range(agents)), cfg, ready_timeout_s=600, run_timeout_s=600)
+    async with Swarm(spec) as sw:
+        out["bring_up_s"] = time.perf_counter() - t0
+        hop = await one_hop_s(sw)
+        tree = [await sw.run() for _ in range(2)][-1]  # the first run warms caches
+        out["rss_mb"] = [rss_mb(c.pid) for c in sw.children.all() if c.name.startswith("agent-") and c.alive()]
+        out["router_rss_mb"] = rss_mb(sw.children["router"].pid)
+    spec_a2a = SwarmSpec(str(dataset), list(range(agents)), cfg, mode="all-to-all",
+                         ready_timeout_s=600, run_timeout_s=600)
+    async with Swarm(spec_a2a) as sw:
+        a2a = await sw.run()
+    lat = [b - a for a, b in zip(tree.iteration_t, tree.iteration_t[1:])]
+    out.update(
+        one_hop_ms=hop * 1e3,
+        bound_ms=2 * out["depth"] * hop * 1e3,
+        iteration_ms_median=statistics.median(lat) * 1e3,
+        iteration_ms_p90=sorted(lat)[int(0.9 * (len(lat) - 1))] * 1e3,
+        tree_msgs_per_it=tree.messages / iterations,
+        tree_app_bytes_per_it=tree.bytes / iterations,
+        tree_wire_bytes_per_it=tree.wire_bytes["total"] / iterations,
+        a2a_msgs_per_it=a2a.messages / iterations,
+        a2a_app_bytes_per_it=a2a.bytes / iterations,
+        a2a_wire_bytes_per_it=a2a.wire_bytes["total"] / iterations,
+        completed=tree.completed and a2a.completed,
+    )
+    step = compute_step_s(dataset, iterations)
+    out["step_ms"] = step * 1e3
+    out["compute_bound_ms"] = compute_bound_s(agents, step, hop, os.cpu_count() or 1) * 1e3
+    return out
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--echo":
+        _echo(*sys.argv[2:5])
+        return
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", type=int, action="append", help="Swarm sizes (default 16 and 64).")
+    ap.add_argument("--iterations", type=int, default=40)
+    ap.add_argument("--plans", type=int, default=64)
+    ap.add_argument("--dim", type=int, default=1920, help="Plan length (8×8 cells × 30 minutes).")
+    args = ap.parse_args()
+    sizes = args.agents or [16, 64]
+    from dorl_runtime.logs import configure_logging
+
+    configure_logging(False, "warning")
+    print(f"swarm benchmark: {os.cpu_count()} CPUs, {args.plans} plans × {args.dim} values per agent, "
+          f"{args.iterations} iterations; agent processes over one Zenoh router on loopback")
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sizes:
+            ds = write_dataset(Path(tmp) / f"ds{n}", agents=n, plans=args.plans, dim=args.dim, ones=40, seed=n)
+            r = asyncio.run(bench(n, args.iterations, ds))
+            rss = r["rss_mb"]
+            print(f"\n{n} agents (tree depth {r['depth']}), up in {r['bring_up_s']:.1f} s, completed={r['completed']}")
+            print(f"  one hop (agent→router→agent, median) {r['one_hop_ms']:.3f} ms; "
+                  f"bound 2×depth×hop = {r['bound_ms']:.2f} ms")
+            print(f"  iteration latency: median {r['iteration_ms_median']:.2f} ms, p90 {r['iteration_ms_p90']:.2f} ms "
+                  f"= {r['iteration_ms_median'] / r['bound_ms']:.2f}× the bound (target ≤ 3×)")
+            print(f"  one core's compute per iteration {r['step_ms']:.2f} ms; with it, levels sharing "
+                  f"{os.cpu_count()} CPUs: bound {r['compute_bound_ms']:.2f} ms = "
+                  f"{r['iteration_ms_median'] / r['compute_bound_ms']:.2f}× measured/bound")
+            print(f"  per iteration   tree: {r['tree_msgs_per_it']:.0f} messages (2·(U−1) = {2 * (n - 1)}), "
+                  f"{r['tree_app_bytes_per_it']:.0f} app bytes, {r['tree_wire_bytes_per_it']:.0f} wire bytes")
+            print(f"           all-to-all: {r['a2a_msgs_per_it']:.0f} messages (U·(U−1) = {n * (n - 1)}), "
+                  f"{r['a2a_app_bytes_per_it']:.0f} app bytes, {r['a2a_wire_bytes_per_it']:.0f} wire bytes")
+            saving_m = 1 - r["tree_msgs_per_it"] / r["a2a_msgs_per_it"]
+            saving_b = 1 - r["tree_wire_bytes_per_it"] / r["a2a_wire_bytes_per_it"]
+            print(f"  tree saves {100 * saving_m:.1f} % of messages and {100 * saving_b:.1f} % of wire bytes "
+                  f"(the paper reports about 94 %)")
+            print(f"  memory: agent RSS median {statistics.median(rss):.1f} MB, max {max(rss):.1f} MB "
+                  f"(target ≤ 80 MB); router {r['router_rss_mb']:.1f} MB")
+
+
+if __name__ == "__main__":
+    main()
