@@ -115,6 +115,7 @@ class RunReport:
     iterations_redone: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     faults: list[FaultRecord] = field(default_factory=list)
+    fault_free_global_cost: float | None = None  # same dataset and seed, no faults, in-process
 
     def to_json(self) -> dict:
         return {
@@ -129,6 +130,9 @@ class RunReport:
             "iteration_latency_s": _diffs(self.iteration_t),
             "iterations_redone": self.iterations_redone, "rejected": self.rejected,
             "faults": [f.to_json() for f in self.faults],
+            "fault_free_global_cost": self.fault_free_global_cost,
+            "cost_vs_fault_free": (self.global_cost[-1] - self.fault_free_global_cost
+                                   if self.global_cost and self.fault_free_global_cost is not None else None),
         }
 
 
@@ -438,6 +442,8 @@ class Swarm:
             if rec.applied_t is not None and rec.undone_t is None and rec.fault.action in ("freeze", "partition", "delay", "loss"):
                 self._undo_fault(rec)
         self._collect(report, order, done, root_members, members)
+        if records and spec.dataset:
+            report.fault_free_global_cost = self._fault_free_cost()
         if meter is not None:
             meter.poll()
             sent, recv = meter.total()
@@ -486,6 +492,19 @@ class Swarm:
                 row[1] += b
             for reason, n in m.get("rejected", {}).items():
                 report.rejected[reason] = report.rejected.get(reason, 0) + n
+
+    def _fault_free_cost(self) -> float | None:
+        """The final global cost of the same run without faults (in-process cores, same seed)."""
+        if not hasattr(self, "_reference_cost"):
+            from dataclasses import replace
+
+            from dorl_runtime.epos.dataset import read_dataset
+            from dorl_runtime.epos.engine import run_cores
+
+            problem = read_dataset(self.spec.dataset, max_plans=self.spec.max_plans).problem()
+            ref = run_cores(problem, replace(self.spec.epos, timeout=None))
+            self._reference_cost = ref.global_cost[-1] if ref.global_cost else None
+        return self._reference_cost
 
     # --- faults ---------------------------------------------------------------------------------
 

@@ -23,6 +23,9 @@ def render_text(reports, spec, out: TextIO) -> None:
             print(f"  wire bytes ({r.wire_bytes['source']}): {r.wire_bytes['total']} "
                   f"(to agents {r.wire_bytes['router_to_agents']}, from agents {r.wire_bytes['agents_to_router']})",
                   file=out)
+        if r.fault_free_global_cost is not None and r.global_cost:
+            print(f"  fault-free run, same seed: final global cost {r.fault_free_global_cost:.6g} "
+                  f"(this run {r.global_cost[-1] - r.fault_free_global_cost:+.6g})", file=out)
         if r.rejected:
             print(f"  rejected/counted: {dict(sorted(r.rejected.items()))}", file=out)
         for f in r.faults:
