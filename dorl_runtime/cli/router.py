@@ -59,6 +59,9 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         with open_session(opts) as session:
+            if tmp is not None:  # zenoh has read the dictionary: do not leave it on disk
+                tmp.cleanup()
+                tmp = None
             # One line on stdout says the router is up: orchestrators wait for it.
             print(f"dorl-router ready zid={session.zid()} listen={','.join(opts.listen)}", flush=True)
             log.info("router up", zid=str(session.zid()), listen=opts.listen, auth=creds is not None)
