@@ -102,9 +102,9 @@ def build_do_rl_trainer(
     evaluator = None
     try:
         if learner.eval_interval:
-            # the eval worlds run in the training process: evaluations are short and rare, and
-            # extra worker processes would only compete with the training workers for the cores
-            eval_env = WorldVecEnv(eval_cfg, values, min(learner.eval_episodes, learner.envs), selector, 0)
+            # the evaluation worlds get their own workers: they sleep while training runs and the
+            # training workers sleep while an evaluation runs, so the two never compete for cores
+            eval_env = WorldVecEnv(eval_cfg, values, min(learner.eval_episodes, learner.envs), selector, learner.workers)
             evaluator = PolicyEvaluator(eval_env, learner.eval_episodes)
         meta = policy_meta(scenario)
         if resume:
