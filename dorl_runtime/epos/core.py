@@ -273,6 +273,13 @@ class EposAgent:
         if msg.run != self.run:
             out.append(Rejected(self.id, msg, f"run {msg.run}, expected {self.run}"))
             return
+        if self.phase is Phase.DONE and isinstance(msg, Up) and msg.epoch == self.epoch:
+            # a child that missed our last top-down message has no one else to ask: nothing is
+            # waiting on its response here any more, so no timer of ours would resend it
+            last = self._last_down.get(msg.sender)
+            if last is not None and last.iteration == msg.iteration:
+                out.append(Send(msg.sender, last))
+            return
         if msg.epoch < self.epoch or self.phase in (Phase.DONE, Phase.LEFT):
             return  # stale: an older view's or a finished run's traffic
         if msg.epoch > self.epoch or msg.iteration > self.iteration or self.phase is Phase.IDLE:

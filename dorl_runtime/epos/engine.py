@@ -66,13 +66,15 @@ class CoreEngine:
     """Drives the cores of one problem to the end of the run."""
 
     def __init__(self, problem: EposProblem, config: EposConfig, *, faults: Faults | None = None,
-                 crashes: Mapping[int, float] | None = None, run: int = 0, encode: bool = True) -> None:
+                 crashes: Mapping[int, float] | None = None, run: int = 0, encode: bool = True,
+                 max_events: int = 10_000_000) -> None:
         if crashes and config.timeout is None:
             raise ValueError("crashes need config.timeout so the survivors notice")
         self.problem, self.config = problem, config
         self.faults = faults or Faults()
         self.crashes = dict(crashes or {})
         self.encode = encode
+        self.max_events = max_events
         self.stats = BusStats()
         model = problem.model(config)
         alpha, beta = config.weights(problem.agents)
@@ -91,7 +93,7 @@ class CoreEngine:
         self._members = tuple(members)
         self._epoch = 0
         self._selected: dict[int, dict[int, int]] = {}
-        self._responses: dict[int, GlobalResponse] = {}
+        self._responses: dict[int, tuple[GlobalResponse, tuple[int, ...]]] = {}  # with the view's members
         self._finished: set[int] = set()
 
     def run(self) -> EposResult:
@@ -100,7 +102,11 @@ class CoreEngine:
             self._push(at, "crash", aid, None)
         for aid, agent in self.agents.items():
             self._apply(aid, agent.handle(Start(self._now)))
+        events = 0
         while self._queue and len(self._finished) < len(self._members):
+            events += 1
+            if events > self.max_events:
+                raise RuntimeError(f"the run did not finish within {self.max_events} events")
             at, _, kind, aid, payload = heapq.heappop(self._queue)
             self._now = at
             if kind == "crash":
@@ -117,6 +123,8 @@ class CoreEngine:
                 if self._timers.get((aid, key)) == token:
                     del self._timers[(aid, key)]
                     self._apply(aid, self.agents[aid].handle(TimerFired(key, at)))
+        if len(self._finished) < len(self._members):
+            raise RuntimeError("the run stalled: agents are waiting and nothing is in flight (set a timeout)")
         return self._result(time.perf_counter() - t0)
 
     # --- effects ------------------------------------------------------------------------------
@@ -134,7 +142,7 @@ class CoreEngine:
             elif isinstance(eff, PlanSelected):
                 self._selected.setdefault(eff.iteration, {})[eff.agent] = eff.plan
             elif isinstance(eff, GlobalResponse):
-                self._responses[eff.iteration] = eff
+                self._responses[eff.iteration] = (eff, self._members)
             elif isinstance(eff, Finished):
                 self._finished.add(eff.agent)
             elif isinstance(eff, Rejected):
@@ -184,9 +192,9 @@ class CoreEngine:
         model = self.problem.model(self.config)
         last: dict[int, int] = {}
         for it in sorted(self._responses):
-            g = self._responses[it]
+            g, members = self._responses[it]
             last.update(self._selected.get(it, {}))
-            chosen = [last.get(aid, -1) for aid in self.problem.ids]
+            chosen = [last.get(aid, -1) if aid in members else -1 for aid in self.problem.ids]
             res.record(model, g.response, g.dsum, g.dsq, g.agents, chosen)
         return res
 
