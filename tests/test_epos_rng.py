@@ -85,3 +85,14 @@ def test_rows_version_equals_the_scalar_version():
 def test_no_finite_candidate_is_an_error():
     with pytest.raises(ValueError, match="finite"):
         reservoir_argmin(np.array([np.nan, np.inf]), JavaRandom(0))
+
+
+def test_rows_version_handles_very_long_rows(monkeypatch):
+    import dorl_runtime.epos.kernels as kernels
+
+    monkeypatch.setattr(kernels, "_THRESHOLDS", kernels._THRESHOLDS[:1])  # as if rows were > 4 097 long
+    rng = np.random.default_rng(1)
+    v = rng.integers(0, 2, (6, 12)).astype(float)
+    seeds = [agent_seed(9, i) for i in range(6)]
+    got = reservoir_argmin_rows(v, JavaRandomBank(seeds), np.arange(6))
+    assert got.tolist() == [reservoir_argmin(v[i], JavaRandom(s)) for i, s in enumerate(seeds)]

@@ -56,8 +56,10 @@ def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = 
 
         sparse = SparseRun(problem, config)
         if measure_bytes:
+            d = problem.dim
             sparse.on_iteration = lambda r, it, G, gd, gq: _count_bytes(
-                r.order, r.tree, it, r.n_sent, r.new_sub, r.new_d, r.new_q, r.kept_last, r.final, G, gd, gq, run)
+                r.order, r.tree, it, r.n_sent, r.new[:, :d], r.new[:, d], r.new[:, d + 1], r.kept_last, r.final,
+                G, gd, gq, run)
         return sparse.run()
     return _run_generic(problem, config, measure_bytes=measure_bytes, run=run)
 

@@ -96,29 +96,42 @@ class SparseRun:
         self.lin_w = np.zeros((self.dim, 3))  # columns: 1, g, G (G refreshed each iteration)
         self.lin_w[:, 0] = 1.0
         self.lin_w[:, 1] = goal
+        self.slots = np.arange(self.k)[None, :]
+        self.n_fresh = self.tree.subtree.astype(np.float64)
+        self.n_full = np.full(self.u, float(self.u))
+        self.all_kept = np.ones(self.u, dtype=bool)
+        self.problem_order = np.argsort(self.pidx)
+        # path[p]: flat indices of the approvals on the way from the root down to p (a subtree is
+        # kept only if every one of them approved), padded with the always-True last entry
+        depth = len(self.tree.levels)
+        self.path = np.full((self.u, max(depth - 1, 1)), self.u * self.k, dtype=np.int64)
+        for p in range(1, self.u):
+            q, j = p, 0
+            while q > 0:
+                self.path[p, j] = self.tree.parent[q] * self.k + self.tree.slot[q]
+                q, j = int(self.tree.parent[q]), j + 1
 
     def run(self) -> EposResult:
         t0 = time.perf_counter()
         u, dim, k, tree, model = self.u, self.dim, self.k, self.tree, self.model
+        D, Q = dim, dim + 1  # columns of the local-cost sum and sum of squares beside each vector
+        # rows of (response | Σ local | Σ local²): held[c] as c's parent holds it, new[c] as c sent
+        # it, agg[p] = Σ over p's held children; row u of held/new is the zero "missing child"
+        held = np.zeros((u + 1, dim + 2))
+        new = np.zeros((u + 1, dim + 2))
+        agg = np.zeros((u, dim + 2))
         sel = np.full(u, -1, dtype=np.int64)
-        A = np.zeros((u, dim))
-        ad, aq = np.zeros(u), np.zeros(u)
-        held = np.zeros((u + 1, dim))  # each subtree's response as its parent holds it; row u = 0
-        held_d, held_q = np.zeros(u + 1), np.zeros(u + 1)
-        new_sub = np.zeros((u + 1, dim))
-        new_d, new_q = np.zeros(u + 1), np.zeros(u + 1)
-        approvals = np.ones((u, k), dtype=bool)
+        appr_ext = np.ones(u * k + 1, dtype=bool)  # approvals, plus one True for path padding
+        approvals = appr_ext[: u * k].reshape(u, k)
         G = np.zeros(dim)
         gd = gq = 0.0
         res = EposResult(engine="fast")
         last_cost, unchanged = None, 0
         for it in range(self.cfg.iterations):
             fresh = it == 0
-            n = tree.subtree.astype(np.float64) if fresh else np.full(u, float(u))
-            prev_sel, prev_A, prev_ad, prev_aq = sel.copy(), A, ad, aq
-            held_prev, held_prev_d, held_prev_q = held.copy(), held_d.copy(), held_q.copy()
-            A = np.zeros((u, dim))
-            ad, aq = np.zeros(u), np.zeros(u)
+            n = self.n_fresh if fresh else self.n_full
+            prev_sel, prev_agg, held_prev = sel.copy(), agg, held.copy()
+            agg = np.zeros((u, dim + 2))
             self.lin_w[:, 2] = G
             gm = (G.sum(), float(G @ G), float(G @ self.goal))
             for gr in self.groups:
@@ -126,51 +139,35 @@ class SparseRun:
                 if gr.inner:  # accept or keep each child's new response
                     if fresh:
                         take = gr.has
+                        held[gr.real_ch] = new[gr.real_ch]
                     else:
-                        take = self._combinations(gr, held_prev, held_prev_d, held_prev_q, new_sub, new_d, new_q,
-                                                  gm, gd, gq, n)
+                        take = self._combinations(gr, held_prev, new, gm, gd, gq, n)
+                        held[gr.real_ch] = np.where(take[gr.has][:, None], new[gr.real_ch], held_prev[gr.real_ch])
                     approvals[g] = take
-                    cs = gr.real_ch
-                    if fresh:
-                        held[cs], held_d[cs], held_q[cs] = new_sub[cs], new_d[cs], new_q[cs]
-                    else:
-                        t = take[gr.has]
-                        held[cs] = np.where(t[:, None], new_sub[cs], held_prev[cs])
-                        held_d[cs] = np.where(t, new_d[cs], held_prev_d[cs])
-                        held_q[cs] = np.where(t, new_q[cs], held_prev_q[cs])
-                    A[g] = held[ch].sum(axis=1)
-                    acc_d, acc_q = held_d[ch[:, 0]], held_q[ch[:, 0]]
-                    for j in range(1, k):  # real-valued sums: in the cores' order (0.0 + first is exact)
-                        acc_d = acc_d + held_d[ch[:, j]]
-                        acc_q = acc_q + held_q[ch[:, j]]
-                    ad[g], aq[g] = acc_d, acc_q
-                self._plans(gr, G, held_prev, A, gd, gq, prev_sel, prev_ad, prev_aq, ad, aq, n,
-                            sel, new_sub, new_d, new_q)
+                    acc = held[ch[:, 0]]
+                    for j in range(1, k):  # children in order: the cores' order for the real sums
+                        acc = acc + held[ch[:, j]]
+                    agg[g] = acc
+                self._plans(gr, G, held_prev, agg, prev_agg, gd, gq, prev_sel, n, sel, new)
             # top-down: the root's response is global; rejected subtrees revert
-            G, gd, gq = new_sub[0].copy(), float(new_d[0]), float(new_q[0])
-            held[0], held_d[0], held_q[0] = G, gd, gq
+            G, gd, gq = new[0, :D].copy(), float(new[0, D]), float(new[0, Q])
+            held[0] = new[0]
             final = it + 1 >= self.cfg.iterations
             if not final and self.cfg.converge_after is not None:
                 cost = float(model(G))
                 unchanged = unchanged + 1 if cost == last_cost else 0
                 last_cost = cost
                 final = unchanged >= self.cfg.converge_after
+            kept = self.all_kept if fresh else appr_ext[self.path].all(axis=1)
             if not fresh:
-                kept = np.ones(u, dtype=bool)
-                for lvl in tree.levels[1:]:
-                    par = tree.parent[lvl]
-                    kept[lvl] = kept[par] & approvals[par, tree.slot[lvl]]
                 rev = np.flatnonzero(~kept)
                 if rev.size:
-                    sel[rev], A[rev] = prev_sel[rev], prev_A[rev]
-                    ad[rev], aq[rev] = prev_ad[rev], prev_aq[rev]
-                    held[rev], held_d[rev], held_q[rev] = held_prev[rev], held_prev_d[rev], held_prev_q[rev]
-            self.kept_last = kept if not fresh else np.ones(u, dtype=bool)
-            self.new_sub, self.new_d, self.new_q, self.n_sent, self.final = new_sub, new_d, new_q, n, final
+                    sel[rev], agg[rev], held[rev] = prev_sel[rev], prev_agg[rev], held_prev[rev]
+            self.kept_last, self.new, self.n_sent, self.final = kept, new, n, final
             res.messages += 2 * (u - 1)
             if self.on_iteration is not None:
                 res.bytes += self.on_iteration(self, it, G, gd, gq)
-            res.record(model, G, gd, gq, u, [int(s) for s in sel[np.argsort(self.pidx)]])
+            res.record(model, G, gd, gq, u, sel[self.problem_order].tolist())
             if final:
                 break
         res.wall_s = time.perf_counter() - t0
@@ -178,9 +175,10 @@ class SparseRun:
 
     on_iteration = None  # hook: (run, iteration, G, gd, gq) -> bytes sent, for byte accounting
 
-    def _combinations(self, gr: _Group, held_prev, held_prev_d, held_prev_q, new_sub, new_d, new_q, gm, gd, gq, n):
-        g, ch, k = gr.pos, gr.ch, self.k
-        d = new_sub[ch] - held_prev[ch]  # (B, k, D); zero for a missing or unchanged child
+    def _combinations(self, gr: _Group, held_prev, new, gm, gd, gq, n):
+        g, ch, k, D = gr.pos, gr.ch, self.k, self.dim
+        nc, pc = new[ch], held_prev[ch]  # (B, k, D + 2)
+        d = nc[:, :, :D] - pc[:, :, :D]  # zero for a missing or unchanged child
         lin = d @ self.lin_w  # (B, k, 3): Σd, Σg·d, ΣG·d
         quad = ((self.bits @ (d @ d.transpose(0, 2, 1))) * self.bits).sum(axis=-1)  # (B, C): bᵀ·Gram·b
         lc = self.bits @ lin  # (B, C, 3)
@@ -193,24 +191,23 @@ class SparseRun:
             others_d, others_q = np.full(g.size, gd), np.full(g.size, gq)
             combo_d, combo_q = np.zeros((g.size, self.bits.shape[0])), np.zeros((g.size, self.bits.shape[0]))
             for j in range(k):  # the cores' order: G's sums minus each previous, then the combination
-                c = ch[:, j]
-                others_d -= held_prev_d[c]
-                others_q -= held_prev_q[c]
+                others_d -= pc[:, j, D]
+                others_q -= pc[:, j, D + 1]
                 on = self.bits[None, :, j] > 0
-                combo_d += np.where(on, new_d[c][:, None], held_prev_d[c][:, None])
-                combo_q += np.where(on, new_q[c][:, None], held_prev_q[c][:, None])
+                combo_d += np.where(on, nc[:, j, D][:, None], pc[:, j, D][:, None])
+                combo_q += np.where(on, nc[:, j, D + 1][:, None], pc[:, j, D + 1][:, None])
             obj = objective(obj, others_d[:, None] + combo_d, others_q[:, None] + combo_q,
                             n[g][:, None], self.alpha[g][:, None], self.beta[g][:, None])
         choice = reservoir_argmin_rows(obj + gr.combo_pad, self.bank, g)
-        return ((choice[:, None] >> np.arange(k)[None, :]) & 1).astype(bool) & gr.has
+        return ((choice[:, None] >> self.slots) & 1).astype(bool) & gr.has
 
-    def _plans(self, gr: _Group, G, held_prev, A, gd, gq, prev_sel, prev_ad, prev_aq, ad, aq, n,
-               sel, new_sub, new_d, new_q) -> None:
-        g, batch, rows, ext, dim = gr.pos, gr.batch, gr.rows, gr.ext, self.dim
-        base = G - held_prev[g]  # G − own_prev − A_prev, exactly
-        base += A[g]
-        ext[:, :dim] = base
-        ext[:, dim] = 0.0
+    def _plans(self, gr: _Group, G, held_prev, agg, prev_agg, gd, gq, prev_sel, n, sel, new) -> None:
+        g, batch, rows, ext, D = gr.pos, gr.batch, gr.rows, gr.ext, self.dim
+        mine = agg[g]
+        base = G - held_prev[g, :D]  # G − own_prev − A_prev, exactly
+        base += mine[:, :D]
+        ext[:, :D] = base
+        ext[:, D] = 0.0
         gathered = ext.ravel()[batch.flat_idx]
         dots = gathered.sum(axis=-1) if batch.val is None else (gathered * batch.val).sum(axis=-1)
         b2 = (base * base).sum(axis=1)
@@ -224,8 +221,8 @@ class SparseRun:
             if self.weighted:
                 prev = prev_sel[g]
                 prev_own = np.where(prev >= 0, batch.local[rows, np.maximum(prev, 0)], 0.0)
-                cur_d = gd - prev_ad[g] + ad[g] - prev_own
-                cur_q = gq - prev_aq[g] + aq[g] - prev_own * prev_own
+                cur_d = gd - prev_agg[g, D] + mine[:, D] - prev_own
+                cur_q = gq - prev_agg[g, D + 1] + mine[:, D + 1] - prev_own * prev_own
                 loc = batch.local
                 obj = objective(obj, cur_d[:, None] + loc, cur_q[:, None] + loc * loc,
                                 n[g][:, None], self.alpha[g][:, None], self.beta[g][:, None])
@@ -233,9 +230,11 @@ class SparseRun:
             obj = np.where(batch.valid, obj, np.inf)
         chosen = reservoir_argmin_rows(obj, self.bank, g)
         sel[g] = chosen
-        ext[:, :dim] = A[g]
+        ext[:, :D] = mine[:, :D]
         ext.ravel()[batch.flat_idx[rows, chosen]] += 1.0 if batch.val is None else batch.val[rows, chosen]
-        new_sub[g] = ext[:, :dim]
         own = batch.local[rows, chosen]
-        new_d[g] = ad[g] + own
-        new_q[g] = aq[g] + own * own
+        out = np.empty((g.size, D + 2))
+        out[:, :D] = ext[:, :D]
+        out[:, D] = mine[:, D] + own
+        out[:, D + 1] = mine[:, D + 1] + own * own
+        new[g] = out

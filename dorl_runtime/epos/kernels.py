@@ -49,33 +49,51 @@ def reservoir_argmin(values: np.ndarray, rng) -> int:
     return int(ties[take[-1]]) if take.size else first
 
 
+_THRESHOLDS = 1.0 / np.arange(2, 4098, dtype=np.float64)  # 1/numOpt for the r-th tie, r = 1, 2, ...
+
+
 def reservoir_argmin_rows(values: np.ndarray, bank: JavaRandomBank, rows: np.ndarray) -> np.ndarray:
     """`reservoir_argmin` of every row at once; row b draws from agent rows[b] of the bank.
 
     Same draws, same choices as the scalar version with that agent's generator; rows without
-    ties leave their generator untouched. Every row needs a finite first value (padding, +inf,
-    goes at the end).
+    ties leave their generator untouched. Rows must hold no NaN and a finite first value
+    (padding, +inf, goes at the end) — true of every objective the kernels produce.
     """
-    v = np.where(np.isnan(values), np.inf, values)
-    runmin = np.minimum.accumulate(v, axis=1)
-    best = runmin[:, -1]
-    out = (v == best[:, None]).argmax(axis=1)  # the first minimum
-    events = v[:, 1:] == runmin[:, :-1]
+    runmin = np.minimum.accumulate(values, axis=1)
+    best = runmin[:, -1:]
+    out = (values == best).argmax(axis=1)  # the first minimum
+    events = values[:, 1:] == runmin[:, :-1]
     n_events = events.sum(axis=1)
     tied = np.flatnonzero(n_events)
     if tied.size == 0:
         return out
-    if not np.isfinite(v[tied, 0]).all():
-        raise ValueError("every row needs a finite first candidate")
-    ev = events[tied]
-    u = bank.draws(rows[tied], n_events[tied])
-    draw_of = np.cumsum(ev, axis=1) - 1  # which draw each event consumed
-    at_min = ev & (v[tied, 1:] == best[tied, None])
-    n_opt = np.cumsum(at_min, axis=1) + 1.0  # candidates sharing the minimum so far
-    u_event = u[np.arange(tied.size)[:, None], np.maximum(draw_of, 0)]
-    switch = at_min & (u_event <= 1.0 / n_opt)
-    last = switch.shape[1] - switch[:, ::-1].argmax(axis=1)  # index in v of the last switch
+    if tied.size < values.shape[0]:
+        values, events, best, n_events = values[tied], events[tied], best[tied], n_events[tied]
+    u = bank.draws(rows[tied], n_events)
+    at_min = events & (values[:, 1:] == best)
+    n_tied = at_min.sum(axis=1)
+    if not n_tied.any():
+        return out  # the draws were for ties that a lower cost later beat
+    if values.shape[1] - 1 > _THRESHOLDS.size:
+        return _rows_slow(values, events, at_min, u, out, tied)
+    # the r-th tie with the final minimum consumed draw #(events so far) and switches if u ≤ 1/(r+1)
+    draw_of = np.cumsum(events, axis=1)
+    draw_of -= 1
+    u_event = np.take_along_axis(u, np.maximum(draw_of, 0), axis=1)
+    rank = np.cumsum(at_min, axis=1)
+    switch = at_min & (u_event <= _THRESHOLDS[np.maximum(rank - 1, 0)])
+    last = switch.shape[1] - switch[:, ::-1].argmax(axis=1)  # index in values of the last switch
     out[tied] = np.where(switch.any(axis=1), last, out[tied])
+    return out
+
+
+def _rows_slow(values, events, at_min, u, out, tied) -> np.ndarray:
+    for r, b in enumerate(tied):
+        ties = np.flatnonzero(at_min[r]) + 1
+        draw_of = np.cumsum(events[r])[ties - 1] - 1
+        ok = np.flatnonzero(u[r, draw_of] <= 1.0 / np.arange(2, ties.size + 2))
+        if ok.size:
+            out[b] = ties[ok[-1]]
     return out
 
 

@@ -16,6 +16,7 @@ _ADD = 0xB
 _MASK = (1 << 48) - 1
 _DOUBLE_UNIT = 1.0 / (1 << 53)
 _CHUNK = 128  # draws per vectorised batch; ties rarely need more
+_U_MASK, _U21, _U22, _U27 = np.uint64(_MASK), np.uint64(21), np.uint64(22), np.uint64(27)
 
 
 def _affine_power(steps: int) -> tuple[int, int]:
@@ -106,13 +107,16 @@ class JavaRandomBank:
     def draws(self, rows: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """(len(rows), max(counts)) doubles: row r holds the next counts[r] `nextDouble()`s of
         agent rows[r] (the rest of the row is filler); each agent advances by its own count."""
-        m = int(counts.max())
-        mult, add = _tables(2 * m)
-        states = (mult[None, : 2 * m] * self.state[rows, None] + add[None, : 2 * m]) & np.uint64(_MASK)
-        hi = states[:, 0::2] >> np.uint64(22)
-        lo = states[:, 1::2] >> np.uint64(21)
+        steps = 2 * int(counts.max())
+        mult, add = _tables(steps)
+        states = np.multiply(self.state[rows, None], mult[:steps])
+        states += add[:steps]
+        states &= _U_MASK
         self.state[rows] = states[np.arange(rows.size), 2 * counts - 1]
-        return ((hi << np.uint64(27)) + lo).astype(np.float64) * _DOUBLE_UNIT
+        hi = states[:, 0::2] >> _U22
+        hi <<= _U27
+        hi += states[:, 1::2] >> _U21
+        return hi.astype(np.float64) * _DOUBLE_UNIT
 
 
 def agent_seed(master_seed: int, agent_index: int) -> int:
