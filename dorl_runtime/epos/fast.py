@@ -58,7 +58,7 @@ def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = 
         if measure_bytes:
             d = problem.dim
             sparse.on_iteration = lambda r, it, G, gd, gq: _count_bytes(
-                r.order, r.tree, it, r.n_sent, r.new[:, :d], r.new[:, d], r.new[:, d + 1], r.kept_last, r.final,
+                r.order, r.tree, it, r.n_sent, r.new[:, :d], r.new[:, d + 1], r.new[:, d + 2], r.kept_last, r.final,
                 G, gd, gq, run)
         return sparse.run()
     return _run_generic(problem, config, measure_bytes=measure_bytes, run=run)

@@ -2,17 +2,19 @@
 
 Agents decide from moments of the candidate responses (`GlobalCost.from_moments`), and with
 integer responses every moment is an exact integer: summing them in another order, or through a
-matrix product, yields the same bits. That freedom is what this path uses:
+matrix product, gives the same bits. That freedom is what this path uses:
 
 - a node's 2^k child combinations are G + Σ_{j∈S} d_j with d_j = new_j − prev_j, so their moments
-  come from one small Gram matrix of the d_j and their products with G, g and 1;
-- the own plans on x = base + p need Σbase·p, one gather over each plan's few ones;
-- base = G − (own previous subtree response) + A, because own_prev + A_prev is exactly the
+  come from a small Gram matrix of the d_j and their products with G, g and 1, and the chosen
+  aggregate is A = A_prev + Σ_{j∈S} d_j;
+- the own plans on x = base + p need Σbase·p: one gather over each plan's few ones;
+- base = G − (own previous subtree response) + A, since own_prev + A_prev is exactly the
   subtree response the agent had;
-- leaves need nothing from this iteration, so all of them decide in one batch up front.
+- leaves need nothing from this iteration, so all of them decide in one batch up front, and
+  the tree's positions are laid out so that every decision group is a contiguous block of rows.
 
-The local-cost sums are real numbers, so they are computed in the cores' order. The result is
-the cores' result to the bit (tests compare them).
+The local-cost sums are real numbers, so they are added in the cores' order. The result is the
+cores' result to the bit (tests compare them).
 """
 
 from __future__ import annotations
@@ -31,127 +33,121 @@ _SHORTCUT_LIMIT = float(2**40)  # squared errors below this stay distinct throug
 
 
 class _Group:
-    """Static tables of one decision group (agents that decide together)."""
+    """Static tables of one decision group: the positions a..b−1, which decide together."""
 
-    def __init__(self, pos: np.ndarray, batch: PlanBatch, tree, k: int, dim: int, n_combos: int) -> None:
+    def __init__(self, a: int, b: int, batch: PlanBatch, tree, k: int, dim: int, width: int, n_combos: int) -> None:
         u = tree.size
-        self.pos = pos
+        self.a, self.b = a, b
+        self.pos = np.arange(a, b)
         self.batch = batch
-        self.rows = np.arange(pos.size)
-        self.ch = tree.children[pos]  # (B, k), u where a child is missing
-        self.has = np.arange(k)[None, :] < tree.n_children[pos][:, None]
-        self.real_ch = self.ch[self.has]
+        self.rows = np.arange(b - a)
+        self.ch = tree.children[a:b]  # (B, k), u where a child is missing
+        self.has = np.arange(k)[None, :] < tree.n_children[a:b][:, None]
         self.inner = bool(self.has.any())
-        # +inf on combinations that would take a missing child's response
-        self.combo_pad = np.where(np.arange(n_combos)[None, :] < (1 << tree.n_children[pos])[:, None], 0.0, np.inf)
-        self.ext = np.zeros((pos.size, dim + 1))  # base with the zero slot that padding points at
-        self.del_u = u
+        self.c0, self.c1 = min(k * a + 1, u), min(k * b + 1, u)  # the children, contiguous
+        self.full = bool(self.has.all())
+        self.combo_pad = np.where(np.arange(n_combos)[None, :] < (1 << tree.n_children[a:b])[:, None], 0.0, np.inf)
+        # plan indices re-based onto rows of `width` columns; padding points at column `dim`, a
+        # scratch column that gathers read as 0 and scatters may dirty
+        idx = batch.flat_idx - (np.arange(b - a) * (dim + 1))[:, None, None]
+        self.gather_idx = idx + (np.arange(b - a) * width)[:, None, None]
+        self.scatter_idx = self.gather_idx + a * width
+        self.ext = np.zeros((b - a, width))
 
 
 class SparseRun:
     def __init__(self, problem: EposProblem, config: EposConfig) -> None:
-        from dorl_runtime.epos.fast import Tree  # shared tree tables
+        from dorl_runtime.epos.fast import Tree
 
         self.cfg = config
         self.model: GlobalCost = problem.model(config)
-        if not self.model.integral:
+        if not self.model.integral or not problem.integral:
             raise ValueError("the sparse fast path needs an integer problem")
         self.order = order_members(problem.ids)
         index_of = {aid: i for i, aid in enumerate(problem.ids)}
         self.pidx = np.array([index_of[a] for a in self.order])
+        self.problem_order = np.argsort(self.pidx)
         self.u, self.dim, self.k = problem.agents, problem.dim, config.children
-        self.tree = Tree(self.u, self.k)
+        self.width = self.dim + 3  # response | scratch | Σ local | Σ local²
+        self.tree = tree = Tree(self.u, self.k)
         plans = [problem.plans[i] for i in self.pidx]
         local = [local_costs(config.local_cost, ps.costs) for ps in plans]
         alpha, beta = config.weights(self.u)
         self.alpha, self.beta = alpha[self.pidx], beta[self.pidx]
         self.weighted = bool(np.any(self.alpha > 0) or np.any(self.beta > 0))
         self.bank = JavaRandomBank([agent_seed(config.seed, a) for a in self.order])
-        goal = self.model.goal if self.model.goal is not None else np.zeros(self.dim)
-        self.goal = goal
-        self.shortcut = not self.weighted and self.model.name in ("rmse", "sqr")
-        # decision groups: all leaves first (they need nothing from this iteration), then the
-        # inner nodes depth by depth, deepest first
-        inner = self.tree.n_children > 0
-        groups = [np.flatnonzero(~inner)]
-        for lvl in reversed(self.tree.levels):
-            g = lvl[inner[lvl]]
-            if g.size:
-                groups.append(g)
+        self.goal = self.model.goal if self.model.goal is not None else np.zeros(self.dim)
         self.bits = combination_bits(self.k).astype(np.float64)  # (C, k)
+        # decision groups: all leaves first (they need nothing from this iteration), then the
+        # inner nodes depth by depth, deepest first; heap order makes each a block of positions
+        n_inner = int((tree.n_children > 0).sum())
+        spans = [(n_inner, self.u)] if n_inner < self.u else []
+        for lvl in reversed(tree.levels):
+            a, b = int(lvl[0]), min(int(lvl[-1]) + 1, n_inner)
+            if a < b:
+                spans.append((a, b))
         self.groups = [
-            _Group(g, PlanBatch.build([plans[p] for p in g], [local[p] for p in g], self.model),
-                   self.tree, self.k, self.dim, self.bits.shape[0])
-            for g in groups if g.size
+            _Group(a, b, PlanBatch.build(plans[a:b], local[a:b], self.model), tree, self.k, self.dim, self.width,
+                   self.bits.shape[0])
+            for a, b in spans
         ]
-        if self.shortcut:
-            # rmse and sqr rise with the squared error, so while squared errors are exact integers
-            # that stay distinct through /D and sqrt, comparing them picks the same plans and ties
-            peak = sum(float(np.abs(b.val if b.val is not None else 1.0).max()) * int(b.flat_idx.shape[2])
-                       for b in (gr.batch for gr in self.groups))
-            bound = self.dim * (peak + float(np.abs(goal).max(initial=0.0))) ** 2
-            self.shortcut = bound < _SHORTCUT_LIMIT
-            for gr in self.groups:  # Σp² − 2Σg·p per plan, folded once
-                gr.plan_sq = gr.batch.s2 - 2.0 * gr.batch.sw
+        peak = max(float(np.abs(p.val).max()) for p in plans)
+        bound = self.dim * (2.0 * self.u * peak + float(np.abs(self.goal).max(initial=0.0))) ** 2
+        # rmse and sqr rise with the squared error: while squared errors are exact integers that
+        # stay distinct through /D and sqrt, comparing them picks the same plans and the same ties
+        self.shortcut = not self.weighted and self.model.name in ("rmse", "sqr") and bound < _SHORTCUT_LIMIT
+        for gr in self.groups:  # Σp² − 2Σg·p per plan, folded once
+            gr.plan_sq = gr.batch.s2 - 2.0 * gr.batch.sw
         self.lin_w = np.zeros((self.dim, 3))  # columns: 1, g, G (G refreshed each iteration)
         self.lin_w[:, 0] = 1.0
-        self.lin_w[:, 1] = goal
+        self.lin_w[:, 1] = self.goal
         self.slots = np.arange(self.k)[None, :]
-        self.n_fresh = self.tree.subtree.astype(np.float64)
+        self.n_fresh = tree.subtree.astype(np.float64)
         self.n_full = np.full(self.u, float(self.u))
         self.all_kept = np.ones(self.u, dtype=bool)
-        self.problem_order = np.argsort(self.pidx)
         # path[p]: flat indices of the approvals on the way from the root down to p (a subtree is
-        # kept only if every one of them approved), padded with the always-True last entry
-        depth = len(self.tree.levels)
-        self.path = np.full((self.u, max(depth - 1, 1)), self.u * self.k, dtype=np.int64)
+        # kept only if every one of them approved), padded with an always-True entry
+        self.path = np.full((self.u, max(len(tree.levels) - 1, 1)), self.u * self.k, dtype=np.int64)
         for p in range(1, self.u):
             q, j = p, 0
             while q > 0:
-                self.path[p, j] = self.tree.parent[q] * self.k + self.tree.slot[q]
-                q, j = int(self.tree.parent[q]), j + 1
+                self.path[p, j] = tree.parent[q] * self.k + tree.slot[q]
+                q, j = int(tree.parent[q]), j + 1
+
+    on_iteration = None  # hook: (run, iteration, G, gd, gq) -> bytes sent, for byte accounting
 
     def run(self) -> EposResult:
         t0 = time.perf_counter()
-        u, dim, k, tree, model = self.u, self.dim, self.k, self.tree, self.model
-        D, Q = dim, dim + 1  # columns of the local-cost sum and sum of squares beside each vector
-        # rows of (response | Σ local | Σ local²): held[c] as c's parent holds it, new[c] as c sent
-        # it, agg[p] = Σ over p's held children; row u of held/new is the zero "missing child"
-        held = np.zeros((u + 1, dim + 2))
-        new = np.zeros((u + 1, dim + 2))
-        agg = np.zeros((u, dim + 2))
+        u, D, W, k, model = self.u, self.dim, self.width, self.k, self.model
+        # rows of (response | scratch | Σ local | Σ local²): held[c] as c's parent holds it,
+        # new[c] as c sent it this iteration, agg[p] over p's held children; row u is the zero
+        # "missing child". Every row of new and every inner row of agg is rewritten each
+        # iteration, so buffers rotate: this iteration's new, patched where subtrees revert,
+        # becomes the next iteration's held. Leaves' agg rows stay zero.
+        held, spare = np.zeros((u + 1, W)), np.zeros((u + 1, W))
+        agg, prev_agg = np.zeros((u, W)), np.zeros((u, W))
         sel = np.full(u, -1, dtype=np.int64)
-        appr_ext = np.ones(u * k + 1, dtype=bool)  # approvals, plus one True for path padding
+        appr_ext = np.ones(u * k + 1, dtype=bool)  # approvals, plus the True used as path padding
         approvals = appr_ext[: u * k].reshape(u, k)
-        G = np.zeros(dim)
+        G = np.zeros(D)
         gd = gq = 0.0
         res = EposResult(engine="fast")
         last_cost, unchanged = None, 0
         for it in range(self.cfg.iterations):
             fresh = it == 0
             n = self.n_fresh if fresh else self.n_full
-            prev_sel, prev_agg, held_prev = sel.copy(), agg, held.copy()
-            agg = np.zeros((u, dim + 2))
+            prev_sel = sel.copy()
+            held_prev, new = held, spare
+            agg, prev_agg = prev_agg, agg
             self.lin_w[:, 2] = G
             gm = (G.sum(), float(G @ G), float(G @ self.goal))
             for gr in self.groups:
-                g, ch = gr.pos, gr.ch
-                if gr.inner:  # accept or keep each child's new response
-                    if fresh:
-                        take = gr.has
-                        held[gr.real_ch] = new[gr.real_ch]
-                    else:
-                        take = self._combinations(gr, held_prev, new, gm, gd, gq, n)
-                        held[gr.real_ch] = np.where(take[gr.has][:, None], new[gr.real_ch], held_prev[gr.real_ch])
-                    approvals[g] = take
-                    acc = held[ch[:, 0]]
-                    for j in range(1, k):  # children in order: the cores' order for the real sums
-                        acc = acc + held[ch[:, j]]
-                    agg[g] = acc
+                if gr.inner:
+                    take = self._children(gr, held_prev, new, agg, prev_agg, gm, gd, gq, n, fresh)
+                    approvals[gr.a : gr.b] = take
                 self._plans(gr, G, held_prev, agg, prev_agg, gd, gq, prev_sel, n, sel, new)
-            # top-down: the root's response is global; rejected subtrees revert
-            G, gd, gq = new[0, :D].copy(), float(new[0, D]), float(new[0, Q])
-            held[0] = new[0]
+            # top-down: the root's response is global; subtrees not approved all the way revert
+            G, gd, gq = new[0, :D].copy(), float(new[0, D + 1]), float(new[0, D + 2])
             final = it + 1 >= self.cfg.iterations
             if not final and self.cfg.converge_after is not None:
                 cost = float(model(G))
@@ -159,59 +155,86 @@ class SparseRun:
                 last_cost = cost
                 final = unchanged >= self.cfg.converge_after
             kept = self.all_kept if fresh else appr_ext[self.path].all(axis=1)
+            res.messages += 2 * (u - 1)
+            if self.on_iteration is not None:  # before the reverts overwrite what was sent
+                self.kept_last, self.new, self.n_sent, self.final = kept, new, n, final
+                res.bytes += self.on_iteration(self, it, G, gd, gq)
+            held, spare = new, held_prev
             if not fresh:
                 rev = np.flatnonzero(~kept)
                 if rev.size:
-                    sel[rev], agg[rev], held[rev] = prev_sel[rev], prev_agg[rev], held_prev[rev]
-            self.kept_last, self.new, self.n_sent, self.final = kept, new, n, final
-            res.messages += 2 * (u - 1)
-            if self.on_iteration is not None:
-                res.bytes += self.on_iteration(self, it, G, gd, gq)
+                    held[rev], agg[rev], sel[rev] = held_prev[rev], prev_agg[rev], prev_sel[rev]
             res.record(model, G, gd, gq, u, sel[self.problem_order].tolist())
             if final:
                 break
         res.wall_s = time.perf_counter() - t0
         return res
 
-    on_iteration = None  # hook: (run, iteration, G, gd, gq) -> bytes sent, for byte accounting
-
-    def _combinations(self, gr: _Group, held_prev, new, gm, gd, gq, n):
-        g, ch, k, D = gr.pos, gr.ch, self.k, self.dim
-        nc, pc = new[ch], held_prev[ch]  # (B, k, D + 2)
-        d = nc[:, :, :D] - pc[:, :, :D]  # zero for a missing or unchanged child
-        lin = d @ self.lin_w  # (B, k, 3): Σd, Σg·d, ΣG·d
-        quad = ((self.bits @ (d @ d.transpose(0, 2, 1))) * self.bits).sum(axis=-1)  # (B, C): bᵀ·Gram·b
-        lc = self.bits @ lin  # (B, C, 3)
-        s2 = gm[1] + 2.0 * lc[:, :, 2] + quad
-        if self.shortcut:
-            obj = s2 - 2.0 * (gm[2] + lc[:, :, 1]) + self.model.gg
+    def _children(self, gr: _Group, held_prev, new, agg, prev_agg, gm, gd, gq, n, fresh) -> np.ndarray:
+        """Accept or keep each child's new response; fills agg for the group; returns the flags."""
+        D, k = self.dim, self.k
+        if gr.full:
+            B = gr.b - gr.a
+            nc = new[gr.c0 : gr.c1].reshape(B, k, -1)
+            pc = held_prev[gr.c0 : gr.c1].reshape(B, k, -1)
         else:
-            obj = self.model.from_moments(gm[0] + lc[:, :, 0], s2, gm[2] + lc[:, :, 1])
-        if self.weighted:
-            others_d, others_q = np.full(g.size, gd), np.full(g.size, gq)
-            combo_d, combo_q = np.zeros((g.size, self.bits.shape[0])), np.zeros((g.size, self.bits.shape[0]))
-            for j in range(k):  # the cores' order: G's sums minus each previous, then the combination
-                others_d -= pc[:, j, D]
-                others_q -= pc[:, j, D + 1]
-                on = self.bits[None, :, j] > 0
-                combo_d += np.where(on, nc[:, j, D][:, None], pc[:, j, D][:, None])
-                combo_q += np.where(on, nc[:, j, D + 1][:, None], pc[:, j, D + 1][:, None])
-            obj = objective(obj, others_d[:, None] + combo_d, others_q[:, None] + combo_q,
-                            n[g][:, None], self.alpha[g][:, None], self.beta[g][:, None])
-        choice = reservoir_argmin_rows(obj + gr.combo_pad, self.bank, g)
-        return ((choice[:, None] >> self.slots) & 1).astype(bool) & gr.has
+            nc, pc = new[gr.ch], held_prev[gr.ch]
+        if fresh:
+            take = gr.has
+            vec = nc[:, :, :D].sum(axis=1)
+        else:
+            d = nc[:, :, :D] - pc[:, :, :D]  # zero for a missing or unchanged child
+            lin = d @ self.lin_w  # (B, k, 3): Σd, Σg·d, ΣG·d
+            gram = np.einsum("bid,bjd->bij", d, d)
+            quad = ((self.bits @ gram) * self.bits).sum(axis=-1)  # (B, C): bᵀ·Gram·b
+            lc = self.bits @ lin  # (B, C, 3)
+            s2 = gm[1] + 2.0 * lc[:, :, 2] + quad
+            if self.shortcut:
+                obj = s2 - 2.0 * (gm[2] + lc[:, :, 1]) + self.model.gg
+            else:
+                obj = self.model.from_moments(gm[0] + lc[:, :, 0], s2, gm[2] + lc[:, :, 1])
+            if self.weighted:
+                obj = self._weigh_combinations(gr, obj, nc, pc, gd, gq, n)
+            choice = reservoir_argmin_rows(obj + gr.combo_pad, self.bank, gr.pos)
+            take = ((choice[:, None] >> self.slots) & 1).astype(bool) & gr.has
+        mine = agg[gr.a : gr.b]
+        if fresh:
+            mine[:, :D] = vec
+        else:  # A = A_prev + Σ of the accepted changes (exact integers)
+            np.add(prev_agg[gr.a : gr.b, :D], (take[:, None, :].astype(np.float64) @ d)[:, 0, :], out=mine[:, :D])
+        # the local-cost sums are real: added child by child, as the cores add them
+        chosen = np.where(take[:, :, None], nc[:, :, D + 1 :], pc[:, :, D + 1 :])  # (B, k, 2)
+        acc = chosen[:, 0]
+        for j in range(1, k):
+            acc = acc + chosen[:, j]
+        mine[:, D + 1 :] = acc
+        return take
+
+    def _weigh_combinations(self, gr, obj, nc, pc, gd, gq, n):
+        D, g, size = self.dim, gr.pos, gr.b - gr.a
+        others_d, others_q = np.full(size, gd), np.full(size, gq)
+        combo_d, combo_q = np.zeros((size, self.bits.shape[0])), np.zeros((size, self.bits.shape[0]))
+        for j in range(self.k):  # the cores' order: G's sums minus each previous, then the combination
+            others_d -= pc[:, j, D + 1]
+            others_q -= pc[:, j, D + 2]
+            on = self.bits[None, :, j] > 0
+            combo_d += np.where(on, nc[:, j, D + 1][:, None], pc[:, j, D + 1][:, None])
+            combo_q += np.where(on, nc[:, j, D + 2][:, None], pc[:, j, D + 2][:, None])
+        return objective(obj, others_d[:, None] + combo_d, others_q[:, None] + combo_q,
+                         n[g][:, None], self.alpha[g][:, None], self.beta[g][:, None])
 
     def _plans(self, gr: _Group, G, held_prev, agg, prev_agg, gd, gq, prev_sel, n, sel, new) -> None:
-        g, batch, rows, ext, D = gr.pos, gr.batch, gr.rows, gr.ext, self.dim
-        mine = agg[g]
-        base = G - held_prev[g, :D]  # G − own_prev − A_prev, exactly
-        base += mine[:, :D]
-        ext[:, :D] = base
+        a, b, batch, rows, ext, D = gr.a, gr.b, gr.batch, gr.rows, gr.ext, self.dim
+        mine = agg[a:b]
+        base = ext[:, :D]
+        np.subtract(G, held_prev[a:b, :D], out=base)  # G − own_prev − A_prev, exactly
+        if gr.inner:
+            base += mine[:, :D]
         ext[:, D] = 0.0
-        gathered = ext.ravel()[batch.flat_idx]
+        gathered = ext.ravel()[gr.gather_idx]
         dots = gathered.sum(axis=-1) if batch.val is None else (gathered * batch.val).sum(axis=-1)
-        b2 = (base * base).sum(axis=1)
-        bg = base @ self.goal
+        b2 = np.einsum("ij,ij->i", base, base)
+        bg = np.einsum("ij,j->i", base, self.goal)  # (numpy's matrix-vector product is slower here)
         if self.shortcut:
             obj = (b2 - 2.0 * bg)[:, None] + 2.0 * dots + gr.plan_sq
         else:
@@ -219,22 +242,20 @@ class SparseRun:
             obj = self.model.from_moments(b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2,
                                           bg[:, None] + batch.sw)
             if self.weighted:
-                prev = prev_sel[g]
+                prev = prev_sel[a:b]
                 prev_own = np.where(prev >= 0, batch.local[rows, np.maximum(prev, 0)], 0.0)
-                cur_d = gd - prev_agg[g, D] + mine[:, D] - prev_own
-                cur_q = gq - prev_agg[g, D + 1] + mine[:, D + 1] - prev_own * prev_own
+                cur_d = gd - prev_agg[a:b, D + 1] + mine[:, D + 1] - prev_own
+                cur_q = gq - prev_agg[a:b, D + 2] + mine[:, D + 2] - prev_own * prev_own
                 loc = batch.local
                 obj = objective(obj, cur_d[:, None] + loc, cur_q[:, None] + loc * loc,
-                                n[g][:, None], self.alpha[g][:, None], self.beta[g][:, None])
+                                n[a:b][:, None], self.alpha[a:b][:, None], self.beta[a:b][:, None])
         if batch.valid is not None:
             obj = np.where(batch.valid, obj, np.inf)
-        chosen = reservoir_argmin_rows(obj, self.bank, g)
-        sel[g] = chosen
-        ext[:, :D] = mine[:, :D]
-        ext.ravel()[batch.flat_idx[rows, chosen]] += 1.0 if batch.val is None else batch.val[rows, chosen]
+        chosen = reservoir_argmin_rows(obj, self.bank, gr.pos)
+        sel[a:b] = chosen
+        out = new[a:b]
+        out[:, :D] = mine[:, :D]
+        new.ravel()[gr.scatter_idx[rows, chosen]] += 1.0 if batch.val is None else batch.val[rows, chosen]
         own = batch.local[rows, chosen]
-        out = np.empty((g.size, D + 2))
-        out[:, :D] = ext[:, :D]
-        out[:, D] = mine[:, D] + own
-        out[:, D + 1] = mine[:, D + 1] + own * own
-        new[g] = out
+        out[:, D + 1] = mine[:, D + 1] + own
+        out[:, D + 2] = mine[:, D + 2] + own * own
