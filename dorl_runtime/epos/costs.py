@@ -7,6 +7,7 @@ Statistics are population ones (divide by n), as in the reference's `Vector`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -122,7 +123,9 @@ def unfairness(dsum, dsq, n):
 
 def local_cost_sum(dsum: float, dsq: float, n: int) -> tuple[float, float]:
     """(mean local cost, unfairness) of n agents from Σ local cost and Σ local cost²."""
-    return float(dsum / n), float(unfairness(dsum, dsq, n))
+    dsum, dsq = float(dsum), float(dsq)
+    diff = dsq / n - (dsum / n) * (dsum / n)  # the same arithmetic as `unfairness`, on scalars
+    return dsum / n, math.sqrt(diff) if diff >= 1e-9 else 0.0
 
 
 def objective(g, dsum, dsq, n, alpha, beta):
@@ -139,7 +142,7 @@ def objective(g, dsum, dsq, n, alpha, beta):
 
 def seq_sum(a: np.ndarray) -> np.ndarray:
     """Left-to-right sum over the last axis, as a Java for-loop adds (numpy's sum is pairwise)."""
-    return np.cumsum(a, axis=-1)[..., -1]
+    return a.cumsum(axis=-1)[..., -1]
 
 
 def _java_var(x: np.ndarray) -> np.ndarray:

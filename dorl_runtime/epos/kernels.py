@@ -57,31 +57,34 @@ def reservoir_argmin_rows(values: np.ndarray, bank: JavaRandomBank, rows: np.nda
 
     Same draws, same choices as the scalar version with that agent's generator; rows without
     ties leave their generator untouched. Rows must hold no NaN and a finite first value
-    (padding, +inf, goes at the end) — true of every objective the kernels produce.
+    (padding, +inf, goes at the end) — true of every objective the kernels produce. Written with
+    array methods rather than numpy's Python-level helpers: this runs a few hundred times a run.
     """
     runmin = np.minimum.accumulate(values, axis=1)
     best = runmin[:, -1:]
     out = (values == best).argmax(axis=1)  # the first minimum
     events = values[:, 1:] == runmin[:, :-1]
     n_events = events.sum(axis=1)
-    tied = np.flatnonzero(n_events)
+    tied = n_events.nonzero()[0]
     if tied.size == 0:
         return out
     if tied.size < values.shape[0]:
         values, events, best, n_events = values[tied], events[tied], best[tied], n_events[tied]
     u = bank.draws(rows[tied], n_events)
     at_min = events & (values[:, 1:] == best)
-    n_tied = at_min.sum(axis=1)
-    if not n_tied.any():
+    if not at_min.any():
         return out  # the draws were for ties that a lower cost later beat
     if values.shape[1] - 1 > _THRESHOLDS.size:
         return _rows_slow(values, events, at_min, u, out, tied)
     # the r-th tie with the final minimum consumed draw #(events so far) and switches if u ≤ 1/(r+1)
-    draw_of = np.cumsum(events, axis=1)
+    draw_of = events.cumsum(axis=1)
     draw_of -= 1
-    u_event = np.take_along_axis(u, np.maximum(draw_of, 0), axis=1)
-    rank = np.cumsum(at_min, axis=1)
-    switch = at_min & (u_event <= _THRESHOLDS[np.maximum(rank - 1, 0)])
+    np.maximum(draw_of, 0, out=draw_of)
+    u_event = u[np.arange(tied.size)[:, None], draw_of]
+    rank = at_min.cumsum(axis=1)
+    rank -= 1
+    np.maximum(rank, 0, out=rank)
+    switch = at_min & (u_event <= _THRESHOLDS[rank])
     last = switch.shape[1] - switch[:, ::-1].argmax(axis=1)  # index in values of the last switch
     out[tied] = np.where(switch.any(axis=1), last, out[tied])
     return out
