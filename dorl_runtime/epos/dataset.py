@@ -76,7 +76,7 @@ def read_plans(path: Path, max_plans: int | None = None) -> tuple[np.ndarray, np
     """(values (L, dim), costs (L,)) of one plans file."""
     rows: list[np.ndarray] = []
     costs: list[float] = []
-    with open(path, encoding="utf-8") as fh:
+    with open(path, encoding="utf-8-sig") as fh:  # tolerate a byte-order mark
         for lineno, line in enumerate(fh, start=1):
             if max_plans is not None and len(rows) >= max_plans:
                 break
@@ -104,7 +104,7 @@ def read_plans(path: Path, max_plans: int | None = None) -> tuple[np.ndarray, np
 
 
 def read_target(path: Path) -> np.ndarray:
-    lines = [(n, l.strip()) for n, l in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if l.strip()]
+    lines = [(n, l.strip()) for n, l in enumerate(path.read_text(encoding="utf-8-sig").splitlines(), 1) if l.strip()]
     if not lines:
         raise DatasetError(f"{path}: the target file is empty")
     if len(lines) > 1:

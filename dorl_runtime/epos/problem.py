@@ -106,8 +106,22 @@ class EposProblem:
         return goal_ok and all(p.sparse for p in self.plans)
 
     def model(self, config: EposConfig) -> GlobalCost:
-        integral = self.integral if config.arithmetic == "auto" else config.arithmetic == "integer"
-        return GlobalCost.build(config.global_cost, self.goal, self.dim, integral=integral)
+        return decision_model(config, self.goal, self.dim, all_sparse=all(p.sparse for p in self.plans))
+
+
+def decision_model(config: EposConfig, goal: np.ndarray | None, dim: int, *, all_sparse: bool) -> GlobalCost:
+    """The cost model every agent of a run must decide with (what `EposProblem.model` builds).
+
+    A driver whose agents each hold only their own plans passes `all_sparse` as agreed for the
+    run (or sets `config.arithmetic` explicitly); agents that build different models can break
+    ties differently.
+    """
+    goal_integral = goal is None or bool(np.all(np.asarray(goal) == np.round(goal)))
+    if config.arithmetic == "auto":
+        integral = all_sparse and goal_integral
+    else:
+        integral = config.arithmetic == "integer"
+    return GlobalCost.build(config.global_cost, goal, dim, integral=integral)
 
 
 @dataclass(slots=True)
