@@ -75,3 +75,35 @@ def test_a_thousand_agents_through_the_cores():
     assert time.perf_counter() - t0 < 60
     check_result(problem, EposConfig(iterations=3), result, agents=1000)
     assert result.global_cost[-1] <= result.global_cost[0]
+
+
+def test_warm_view_changes_keep_the_selections():
+    # GIVEN an inner agent that crashes in the second iteration, and warm view changes
+    config = EposConfig(iterations=8, timeout=0.05)
+    engine = CoreEngine(PROBLEM, config, crashes={9: 0.0105}, warm_views=True)
+    result = engine.run()
+    assert engine.stats.views == 1
+    check_result(PROBLEM, config, result)
+    # THEN no survivor re-selects in the view's first iteration, so from there on the global
+    # cost only falls (α = β = 0), starting from the survivors' current response
+    costs = result.global_cost
+    assert all(b <= a + 1e-12 for a, b in zip(costs[1:], costs[2:]))
+    assert costs[-1] < costs[0]
+
+
+def test_subtree_size_on_the_wire_is_the_senders_subtree():
+    from dorl_runtime.epos.messages import Up
+
+    engine = CoreEngine(PROBLEM, EposConfig(iterations=3))
+    sizes: dict[int, set[int]] = {}
+    send = engine._send
+
+    def spy(eff):
+        if isinstance(eff.message, Up):
+            sizes.setdefault(eff.message.sender, set()).add(eff.message.subtree_size)
+        send(eff)
+
+    engine._send = spy
+    engine.run()
+    assert all(len(s) == 1 for s in sizes.values())  # the same in every iteration
+    assert sizes[0] == {1} and sizes[13] == {7}  # a leaf; a child of the root (15 agents)

@@ -102,7 +102,32 @@ class EposAgent:
 
     @property
     def global_response(self) -> np.ndarray:
+        """The last global response this agent received (zeros before the first)."""
         return self._G
+
+    # `iteration` (a plain attribute, part of the contract): the iteration in progress, or the
+    # next one to begin. A view change should resume at the minimum of the survivors' values so
+    # that nobody skips an iteration. `selected`: the plan chosen so far (-1 before any).
+
+    @classmethod
+    def for_agent(cls, agent_id: int, plans: PlanSet, *, config: EposConfig, goal, ids: Sequence[int],
+                  members: Sequence[int] | None = None, all_sparse: bool | None = None, run: int = 0,
+                  epoch: int = 0) -> EposAgent:
+        """One agent's core built from its own data, exactly as the in-process engine builds it.
+
+        `ids` are the run's agent ids in problem order (α and β per agent are indexed by them);
+        `all_sparse` says whether every agent holds sparse plans (default: this agent's own
+        kind), which with `config.arithmetic` decides the cost model all agents must share.
+        """
+        from dorl_runtime.epos.problem import decision_model
+        from dorl_runtime.epos.rng import agent_rng
+
+        ids = tuple(int(i) for i in ids)
+        alpha, beta = config.weights(len(ids))
+        i = ids.index(int(agent_id))
+        model = decision_model(config, goal, plans.dim, all_sparse=plans.sparse if all_sparse is None else all_sparse)
+        return cls(agent_id, plans, config=config, model=model, members=ids if members is None else members,
+                   rng=agent_rng(config.seed, agent_id), alpha=alpha[i], beta=beta[i], run=run, epoch=epoch)
 
     # --- state --------------------------------------------------------------------------------
 
@@ -110,7 +135,8 @@ class EposAgent:
         """Forget everything learnt under the previous view (reference: `reset()`)."""
         dim = self._plans.dim
         self._fresh = True  # the first iteration of a view: no global knowledge
-        self._n = 0
+        self._n = 0  # agents in the tree as this agent knows it: its subtree's, until the first top-down
+        self._subtree = 0  # agents in this agent's subtree
         self._G = np.zeros(dim)
         self._gd = self._gq = 0.0
         self._A = np.zeros(dim)
@@ -124,6 +150,7 @@ class EposAgent:
         self._prev_sub_q: list[float] = []
         self._approvals: list[bool] = []
         self._prev_sel = -1  # the zero plan, local cost 0
+        self._warm = False
         self._inbox: dict[int, Up] = {}
         self._last_up = None
         self._last_down = {}
@@ -159,9 +186,10 @@ class EposAgent:
         msgs = [self._inbox[c] for c in self.view.children]
         self._inbox = {}
         if self._fresh:
-            self._n = 1 + sum(m.subtree_size for m in msgs)
+            self._subtree = self._n = 1 + sum(m.subtree_size for m in msgs)
         self._choose_children(msgs)
-        self._choose_plan()
+        if not (self._fresh and self._warm and self.selected >= 0):
+            self._choose_plan()  # a warm view's first iteration re-sends the kept plans instead
         response = self._A.copy()
         self._plans.add_to(response, self.selected)
         own = float(self._local[self.selected])
@@ -171,7 +199,7 @@ class EposAgent:
             down = Down(self.run, self.epoch, self.iteration, self.id, self._n, True, final, response, dsum, dsq)
             self._go_down(down, out)
             return
-        up = Up(self.run, self.epoch, self.iteration, self.id, self._n, response, dsum, dsq)
+        up = Up(self.run, self.epoch, self.iteration, self.id, self._subtree, response, dsum, dsq)
         self._last_up = up
         out.append(Send(self.view.parent, up))
         self.phase = Phase.WAIT_DOWN
@@ -260,7 +288,7 @@ class EposAgent:
         if self.view.is_root:
             out.append(GlobalResponse(self.iteration, msg.response, msg.dsum, msg.dsq, self._n))
         self.iteration += 1
-        self._fresh = False
+        self._fresh = self._warm = False
         if msg.final or self.iteration >= self._cfg.iterations:
             self.phase = Phase.DONE
             out.append(Finished(self.id, self.selected, self.iteration))
@@ -352,6 +380,7 @@ class EposAgent:
             return
         self.view = view
         self._reset_view_state()
+        self._warm = ev.warm
         self.iteration = ev.iteration
         if self.phase is Phase.IDLE:
             return  # Start will begin the first iteration of this view

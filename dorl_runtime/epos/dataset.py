@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from dorl_runtime.epos.plans import PlanSet
 from dorl_runtime.epos.problem import EposProblem
 
 _AGENT_FILE = re.compile(r"^agent_(\d+)\.plans$")
+_HEX_OR_SPECIAL = re.compile(r"[xXnN_]")  # spellings the C parser and float() read differently
 
 
 class DatasetError(ValueError):
@@ -51,6 +53,16 @@ class EposDataset:
 
 
 def _parse_numbers(text: str, where: str, what: str) -> np.ndarray:
+    # fast path: numpy's C parser, trusted only when it consumed exactly one value per field
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            values = np.fromstring(text, dtype=np.float64, sep=",")
+        except ValueError:
+            values = None
+    if values is not None and values.size == text.count(",") + 1 and np.all(np.isfinite(values)) \
+            and not _HEX_OR_SPECIAL.search(text):
+        return values
     parts = [p.strip() for p in text.split(",")]
     if any(p == "" for p in parts):
         raise DatasetError(f"{where}: empty value in the {what}")

@@ -26,7 +26,6 @@ from dorl_runtime.epos.messages import (
     SetTimer, Stalled, Start, TimerFired,
 )
 from dorl_runtime.epos.problem import EposConfig, EposProblem, EposResult
-from dorl_runtime.epos.rng import agent_rng
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,7 +66,7 @@ class CoreEngine:
 
     def __init__(self, problem: EposProblem, config: EposConfig, *, faults: Faults | None = None,
                  crashes: Mapping[int, float] | None = None, run: int = 0, encode: bool = True,
-                 max_events: int = 10_000_000) -> None:
+                 max_events: int = 10_000_000, warm_views: bool = False) -> None:
         if crashes and config.timeout is None:
             raise ValueError("crashes need config.timeout so the survivors notice")
         self.problem, self.config = problem, config
@@ -75,14 +74,14 @@ class CoreEngine:
         self.crashes = dict(crashes or {})
         self.encode = encode
         self.max_events = max_events
+        self.warm_views = warm_views
         self.stats = BusStats()
-        model = problem.model(config)
-        alpha, beta = config.weights(problem.agents)
+        all_sparse = all(p.sparse for p in problem.plans)
         members = problem.ids
         self.agents = {
-            aid: EposAgent(aid, plans, config=config, model=model, members=members,
-                           rng=agent_rng(config.seed, aid), alpha=alpha[i], beta=beta[i], run=run)
-            for i, (aid, plans) in enumerate(zip(problem.ids, problem.plans))
+            aid: EposAgent.for_agent(aid, plans, config=config, goal=problem.goal, ids=members,
+                                     all_sparse=all_sparse, run=run)
+            for aid, plans in zip(problem.ids, problem.plans)
         }
         self._queue: list = []
         self._seq = itertools.count()
@@ -178,7 +177,7 @@ class CoreEngine:
             self._finished.add(m)
         # restart from the earliest unfinished iteration so no survivor skips one
         resume = min(self.agents[m].iteration for m in survivors)
-        event = MembershipChanged(self._epoch, survivors, resume, self._now)
+        event = MembershipChanged(self._epoch, survivors, resume, self._now, warm=self.warm_views)
         for m in survivors:
             self._apply(m, self.agents[m].handle(event))
 

@@ -225,7 +225,7 @@ def _count_bytes(order, tree, it, n, new_sub, new_d, new_q, kept, final, G, gd, 
     total = 0
     g_vec = wire.encode_vector(G)
     for p in range(1, tree.size):
-        up = Up(run, 0, it, order[p], int(n[p]), new_sub[p], float(new_d[p]), float(new_q[p]))
+        up = Up(run, 0, it, order[p], int(tree.subtree[p]), new_sub[p], float(new_d[p]), float(new_q[p]))
         total += len(wire.encode(up))
         par = int(tree.parent[p])
         down = Down(run, 0, it, order[par], int(n[0]), bool(kept[p]), final, G, gd, gq)

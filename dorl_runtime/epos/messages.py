@@ -105,13 +105,19 @@ class TimerFired:
 
 @dataclass(frozen=True, slots=True)
 class MembershipChanged:
-    """A new view: the tree is recomputed from `members` and the run resumes at `iteration`,
-    from scratch (the first iteration of a view has no global knowledge, like iteration 0)."""
+    """A new view: the tree is recomputed from `members` and the run resumes at `iteration`.
+
+    Cold (default, as I-EPOS after a reorganisation): the first iteration of the view has no
+    global knowledge, like iteration 0, and every agent selects afresh. Warm: agents keep their
+    selections; the first iteration of the view re-aggregates them over the new tree (no agent
+    re-selects), so the run goes on from the survivors' current global response.
+    """
 
     epoch: int
     members: tuple[int, ...]
     iteration: int
     now: float = 0.0
+    warm: bool = False
 
 
 Event = Start | Deliver | TimerFired | MembershipChanged
