@@ -43,22 +43,24 @@ def drone_problem(agents: int, plans: int = 64, seed: int = 0) -> EposProblem:
 
 
 def best_of(fn, repeats: int):
-    best, out = float("inf"), None
+    """Best wall time and best CPU time of this thread over the repeats (load inflates both)."""
+    best, best_cpu, out = float("inf"), float("inf"), None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         out = fn()
         best = min(best, time.perf_counter() - t0)
-    return best, out
+        best_cpu = min(best_cpu, time.thread_time() - c0)
+    return best, best_cpu, out
 
 
 def bench(agents: int, iterations: int, repeats: int, cores: bool, beta: float) -> None:
     problem = drone_problem(agents)
     config = EposConfig(iterations=iterations, beta=beta)
-    fast_s, fast = best_of(lambda: run_fast(problem, config), repeats)
+    fast_s, fast_cpu, fast = best_of(lambda: run_fast(problem, config), repeats)
     line = (f"{agents:5d} agents × 64 plans × {problem.dim} dims × {iterations} iterations, β={beta}: "
-            f"fast {fast_s * 1000:8.1f} ms")
+            f"fast {fast_s * 1000:8.1f} ms (cpu {fast_cpu * 1000:.1f} ms)")
     if cores:
-        cores_s, res = best_of(lambda: run_cores(problem, config), 1)
+        cores_s, _, res = best_of(lambda: run_cores(problem, config), 1)
         same = res.selected == fast.selected and res.global_cost == fast.global_cost
         line += f" | cores {cores_s:6.2f} s, same selections: {same}"
         per = res.bytes / res.messages

@@ -52,7 +52,7 @@ class _Group:
         idx = batch.flat_idx - (np.arange(b - a) * (dim + 1))[:, None, None]
         self.gather_idx = idx + (np.arange(b - a) * width)[:, None, None]
         self.scatter_idx = self.gather_idx + a * width
-        self.ext = np.zeros((b - a, width))
+        self.ext = np.zeros((b - a, width))  # the base, with a scratch column that stays 0
 
 
 class SparseRun:
@@ -230,7 +230,6 @@ class SparseRun:
         np.subtract(G, held_prev[a:b, :D], out=base)  # G − own_prev − A_prev, exactly
         if gr.inner:
             base += mine[:, :D]
-        ext[:, D] = 0.0
         gathered = ext.ravel()[gr.gather_idx]
         dots = gathered.sum(axis=-1) if batch.val is None else (gathered * batch.val).sum(axis=-1)
         b2 = np.einsum("ij,ij->i", base, base)
