@@ -50,7 +50,7 @@ def _echo(endpoint: str, user: str, password: str) -> None:
                     p = await q.get()
                     if p == b"stop":
                         break
-                    s.put("dorl/bench/pong", p, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+                    s.put("dorl/bench/pong", p, congestion_control=zenoh.CongestionControl.BLOCK)
             finally:
                 sub.undeclare()
 
@@ -80,7 +80,7 @@ async def one_hop_s(sw: Swarm, rounds: int = 300) -> float:
                 payload = b"x" * 300  # about one EPOS message
                 for i in range(rounds + 20):
                     t0 = time.perf_counter()
-                    s.put("dorl/bench/ping", payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+                    s.put("dorl/bench/ping", payload, congestion_control=zenoh.CongestionControl.BLOCK)
                     async with asyncio.timeout(5):
                         await q.get()
                     if i >= 20:  # warm-up

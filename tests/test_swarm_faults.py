@@ -68,3 +68,23 @@ def test_root_killed_and_restarted(dataset):
     assert first.faults[0].targets == [AGENTS - 1]
     # the restarted root (a new incarnation) rejoins for run 1 and is the root again
     assert second.completed and second.survivors == list(range(AGENTS))
+
+
+@pytest.mark.slow
+def test_fault_experiment_random_victims(tmp_path):
+    """A longer experiment (deselected by default): 16 agents, three seeded random victims —
+    one killed and restarted, one frozen and thawed, one killed for good — over three runs."""
+    ds = write_dataset(tmp_path / "ds16", agents=16, plans=16, dim=96, seed=9)
+    plan = parse_plan({"seed": 21, "fault": [
+        {"action": "kill", "at_iteration": 5, "random": 1, "duration_s": 0.5},
+        {"action": "freeze", "at_s": 1.0, "random": 1, "duration_s": 2.0},
+        {"action": "kill", "run": 1, "at_iteration": 10, "random": 1},
+    ]}, list(range(16)))
+    cfg = EposConfig(iterations=300, seed=3, timeout=1.0)
+    spec = SwarmSpec(str(ds), list(range(16)), cfg, faults=plan, run_timeout_s=120)
+    reports = _run(spec, 3)
+    assert all(r.completed for r in reports)
+    for r in reports[:2]:
+        assert all(f.applied_t is not None for f in r.faults)
+        assert r.fault_free_global_cost is not None
+    assert len(reports[2].survivors) == 15

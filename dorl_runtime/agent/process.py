@@ -47,12 +47,13 @@ class ZenohDriver:
         self._loop = loop
         self._queue = queue
         self._timers: dict[object, asyncio.TimerHandle] = {}
-        # Block rather than drop when a queue is full: a dropped EPOS message costs a timeout;
-        # express skips batching, which would add up to a batch period per hop.
+        # Block rather than drop when a queue is full: a dropped EPOS message costs a timeout.
+        # Not `express`: express messages each take a whole batch of the transmit queue, and
+        # bursts (64 agents sharing plans) were lost that way; batching measured no slower.
         self._cc = zenoh.CongestionControl.BLOCK
 
     def put(self, key: str, payload: bytes) -> None:
-        self._session.put(key, payload, congestion_control=self._cc, express=True)
+        self._session.put(key, payload, congestion_control=self._cc)
 
     def set_timer(self, token, delay: float) -> None:
         old = self._timers.pop(token, None)

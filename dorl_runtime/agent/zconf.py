@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Literal
 
 DEFAULT_LEASE_MS = 1000
+TX_QUEUE_BATCHES = 16
 ENV_USER = "DORL_ZENOH_USER"
 ENV_PASSWORD = "DORL_ZENOH_PASSWORD"
 
@@ -116,6 +117,10 @@ def build_config(opts: ZenohOptions):
     _put(conf, "transport/link/tx/lease", int(opts.lease_ms))
     # keep_alive is a divisor of the lease: 4 messages per lease on an idle link.
     _put(conf, "transport/link/tx/keep_alive", 4)
+    # Deeper transmit queues (batches) than the default 2: a router fans a burst of U − 1 shares
+    # or reports out to one link at once, and with 2 batches those bursts lost messages.
+    for prio in ("data_high", "data", "data_low"):
+        _put(conf, f"transport/link/tx/queue/size/{prio}", TX_QUEUE_BATCHES)
     if opts.credentials is not None:
         _put(conf, "transport/auth/usrpwd/user", opts.credentials.user)
         _put(conf, "transport/auth/usrpwd/password", opts.credentials.password)

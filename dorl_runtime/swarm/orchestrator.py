@@ -324,8 +324,10 @@ class Swarm:
                 q.put_nowait(body)
 
     def ctl(self, body: dict, run: int = -1) -> None:
+        import zenoh
+
         env = Envelope(self.spec.swarm, Kind.CTL, CTL_SENDER, 0, run, 0, "", -1, pack_map(body))
-        self.session.put(self.keys.ctl, env.encode())
+        self.session.put(self.keys.ctl, env.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
 
     # --- runs -----------------------------------------------------------------------------------
 
@@ -381,6 +383,8 @@ class Swarm:
             if rec.fault.at_s is not None:
                 pending.append(loop.call_later(rec.fault.at_s, fire, rec))
         self.ctl(body, run)
+        started: set[int] = set()
+        resend_at = time.monotonic() + 1.0
         done: dict[int, dict] = {}
         iterations: dict[int, dict] = {}
         order: list[dict] = []
@@ -398,13 +402,20 @@ class Swarm:
                     break
                 if meter is not None:
                     meter.poll()
+                if time.monotonic() > resend_at and not set(members) <= started | set(done):
+                    # A run command that did not reach every agent is sent again (agents that
+                    # have it refuse the repeat as a stale run); bounded by the run timeout.
+                    self.ctl(body, run)
+                    resend_at = time.monotonic() + 1.0
                 ev = await _get(q, min(left, 0.25))
                 if ev is None:
                     continue
                 if ev.get("run") != run:
                     continue
                 kind = ev["ev"]
-                if kind == "iteration":
+                if kind == "started":
+                    started.add(ev["agent"])
+                elif kind == "iteration":
                     order.append(ev)
                     iterations[ev["iteration"]] = ev
                     for rec in records:
