@@ -87,3 +87,37 @@ def test_config_keys_are_zenoh_keys():
         ZenohOptions(mode="client", connect=("http://x",))
     with pytest.raises(ValueError):
         Credentials("a:b", "c")
+
+
+def _make_certs(folder) -> tuple[str, str, str]:
+    """A throw-away CA and a router certificate for 127.0.0.1, made with openssl."""
+    def ossl(*args):
+        subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True, timeout=60)
+
+    ossl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
+         "-days", "2", "-subj", "/CN=dorl-test-ca")
+    ossl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr",
+         "-subj", "/CN=127.0.0.1")
+    (folder / "ext.cnf").write_text("subjectAltName=IP:127.0.0.1\n")
+    ossl("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+         "-out", "router.pem", "-days", "2", "-extfile", "ext.cnf")
+    return str(folder / "ca.pem"), str(folder / "router.pem"), str(folder / "router.key")
+
+
+@pytest.mark.skipif(__import__("shutil").which("openssl") is None, reason="needs openssl to make certificates")
+def test_tls_with_credentials(tmp_path):
+    from dorl_runtime.agent.zconf import TlsFiles
+
+    ca, cert, key = _make_certs(tmp_path)
+    port = free_port()
+    dictionary = CREDS.write_dictionary(tmp_path / "users.txt")
+    router = ZenohOptions(mode="router", listen=(f"tls/127.0.0.1:{port}",), tls=TlsFiles(ca, cert, key),
+                          dictionary_file=str(dictionary))
+    client = dict(mode="client", connect=(f"tls/127.0.0.1:{port}",), connect_timeout_ms=2000)
+    with open_session(router):
+        with open_session(ZenohOptions(**client, tls=TlsFiles(ca), credentials=CREDS)):
+            pass  # TLS handshake and user/password both accepted
+        import zenoh
+
+        with pytest.raises(zenoh.ZError):  # right CA, wrong password
+            open_session(ZenohOptions(**client, tls=TlsFiles(ca), credentials=Credentials("dorl", "x"))).close()
