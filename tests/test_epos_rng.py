@@ -69,7 +69,11 @@ def test_ties_are_uniform():
     assert np.all(np.abs(counts[[1, 2, 4]] - 1000) < 120)
 
 
-def test_rows_version_equals_the_scalar_version():
+@pytest.mark.parametrize("cutoff", [0, 10_000], ids=["vectorised", "scan"])
+def test_rows_version_equals_the_scalar_version(monkeypatch, cutoff):
+    import dorl_runtime.epos.kernels as kernels
+
+    monkeypatch.setattr(kernels, "_SCAN_CUTOFF", cutoff)  # both strategies, same answers
     rng = np.random.default_rng(0)
     for trial in range(100):
         b, l = int(rng.integers(1, 12)), int(rng.integers(2, 20))
@@ -91,6 +95,7 @@ def test_rows_version_handles_very_long_rows(monkeypatch):
     import dorl_runtime.epos.kernels as kernels
 
     monkeypatch.setattr(kernels, "_THRESHOLDS", kernels._THRESHOLDS[:1])  # as if rows were > 4 097 long
+    monkeypatch.setattr(kernels, "_SCAN_CUTOFF", 0)
     rng = np.random.default_rng(1)
     v = rng.integers(0, 2, (6, 12)).astype(float)
     seeds = [agent_seed(9, i) for i in range(6)]

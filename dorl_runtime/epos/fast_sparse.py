@@ -96,8 +96,8 @@ class SparseRun:
         # rmse and sqr rise with the squared error: while squared errors are exact integers that
         # stay distinct through /D and sqrt, comparing them picks the same plans and the same ties
         self.shortcut = not self.weighted and self.model.name in ("rmse", "sqr") and bound < _SHORTCUT_LIMIT
-        for gr in self.groups:  # Σp² − 2Σg·p per plan, folded once
-            gr.plan_sq = gr.batch.s2 - 2.0 * gr.batch.sw
+        for gr in self.groups:  # (Σp² − 2Σg·p)/2 per plan, folded once
+            gr.half_plan_sq = 0.5 * (gr.batch.s2 - 2.0 * gr.batch.sw)
         self.lin_w = np.zeros((self.dim, 3))  # columns: 1, g, G (G refreshed each iteration)
         self.lin_w[:, 0] = 1.0
         self.lin_w[:, 1] = self.goal
@@ -186,13 +186,14 @@ class SparseRun:
             d = nc[:, :, :D] - pc[:, :, :D]  # zero for a missing or unchanged child
             lin = d @ self.lin_w  # (B, k, 3): Σd, Σg·d, ΣG·d
             gram = np.einsum("bid,bjd->bij", d, d)
-            quad = ((self.bits @ gram) * self.bits).sum(axis=-1)  # (B, C): bᵀ·Gram·b
+            quad = np.add.reduce((self.bits @ gram) * self.bits, axis=-1)  # (B, C): bᵀ·Gram·b
             lc = self.bits @ lin  # (B, C, 3)
-            s2 = gm[1] + 2.0 * lc[:, :, 2] + quad
             if self.shortcut:
-                obj = s2 - 2.0 * (gm[2] + lc[:, :, 1]) + self.model.gg
+                # ‖x − g‖² less what every combination shares: same order, same ties
+                obj = quad + 2.0 * (lc[:, :, 2] - lc[:, :, 1])
             else:
-                obj = self.model.from_moments(gm[0] + lc[:, :, 0], s2, gm[2] + lc[:, :, 1])
+                obj = self.model.from_moments(gm[0] + lc[:, :, 0], gm[1] + 2.0 * lc[:, :, 2] + quad,
+                                              gm[2] + lc[:, :, 1])
             if self.weighted:
                 obj = self._weigh_combinations(gr, obj, nc, pc, gd, gq, n)
             choice = reservoir_argmin_rows(obj + gr.combo_pad, self.bank, gr.pos)
@@ -231,13 +232,15 @@ class SparseRun:
         if gr.inner:
             base += mine[:, :D]
         gathered = ext.ravel()[gr.gather_idx]
-        dots = gathered.sum(axis=-1) if batch.val is None else (gathered * batch.val).sum(axis=-1)
-        b2 = np.einsum("ij,ij->i", base, base)
-        bg = np.einsum("ij,j->i", base, self.goal)  # (numpy's matrix-vector product is slower here)
+        dots = np.add.reduce(gathered if batch.val is None else gathered * batch.val, axis=-1)
         if self.shortcut:
-            obj = (b2 - 2.0 * bg)[:, None] + 2.0 * dots + gr.plan_sq
+            # ‖base + p − g‖² = (‖base‖² − 2Σg·base + ‖g‖²) + 2·(Σbase·p + (Σp² − 2Σg·p)/2): the
+            # bracket is the same for all of an agent's plans, so the rest orders them, ties included
+            obj = dots + gr.half_plan_sq
         else:
             b1 = base.sum(axis=1)
+            b2 = np.einsum("ij,ij->i", base, base)
+            bg = np.einsum("ij,j->i", base, self.goal)  # (numpy's matrix-vector product is slower here)
             obj = self.model.from_moments(b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2,
                                           bg[:, None] + batch.sw)
             if self.weighted:

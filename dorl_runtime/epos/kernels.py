@@ -14,17 +14,11 @@ import numpy as np
 
 from dorl_runtime.epos.costs import GlobalCost, objective
 from dorl_runtime.epos.plans import PlanSet
-from dorl_runtime.epos.rng import JavaRandomBank
-
-
-class TieBreaker:
-    """What a decision needs from an agent's generator: n uniform doubles in [0, 1)."""
-
-    def random(self, n: int) -> np.ndarray: ...  # pragma: no cover - protocol
+from dorl_runtime.epos.rng import JavaRandomBank, next_double_from
 
 
 def reservoir_argmin(values: np.ndarray, rng) -> int:
-    """I-EPOS's argmin: scan in order, keep the first minimum, and on the r-th tie with the
+    """I-EPOS's argmin (`rng.random(n)` gives n uniform doubles, e.g. a `JavaRandom`): scan in order, keep the first minimum, and on the r-th tie with the
     current minimum draw u and switch to it when u ≤ 1/(r+1) (uniform among ties).
 
     Draws happen for ties with *every* running minimum, also ones later beaten, exactly as in the
@@ -60,11 +54,13 @@ def reservoir_argmin_rows(values: np.ndarray, bank: JavaRandomBank, rows: np.nda
     (padding, +inf, goes at the end) — true of every objective the kernels produce. Written with
     array methods rather than numpy's Python-level helpers: this runs a few hundred times a run.
     """
+    if values.size <= _SCAN_CUTOFF:
+        return _rows_scan(values, bank, rows)
     runmin = np.minimum.accumulate(values, axis=1)
     best = runmin[:, -1:]
     out = (values == best).argmax(axis=1)  # the first minimum
     events = values[:, 1:] == runmin[:, :-1]
-    n_events = events.sum(axis=1)
+    n_events = _count(events, axis=1)
     tied = n_events.nonzero()[0]
     if tied.size == 0:
         return out
@@ -86,7 +82,35 @@ def reservoir_argmin_rows(values: np.ndarray, bank: JavaRandomBank, rows: np.nda
     np.maximum(rank, 0, out=rank)
     switch = at_min & (u_event <= _THRESHOLDS[rank])
     last = switch.shape[1] - switch[:, ::-1].argmax(axis=1)  # index in values of the last switch
-    out[tied] = np.where(switch.any(axis=1), last, out[tied])
+    out[tied] = np.where(_any(switch, axis=1), last, out[tied])
+    return out
+
+
+# the ufunc reductions themselves: ndarray.sum/.any go through a Python-level wrapper first
+_count = np.add.reduce
+_any = np.logical_or.reduce
+_SCAN_CUTOFF = 600  # below this many candidates in all, a plain scan beats ~40 array operations
+
+
+def _rows_scan(values: np.ndarray, bank: JavaRandomBank, rows: np.ndarray) -> np.ndarray:
+    """The reference's scan itself, row by row, drawing straight from the bank's LCG states."""
+    out = np.empty(values.shape[0], dtype=np.int64)
+    state = bank.state
+    for r, (row, agent) in enumerate(zip(values.tolist(), rows.tolist())):
+        best, pick, n_opt, s = float("inf"), -1, 0, None
+        for i, c in enumerate(row):
+            if c < best:
+                best, pick, n_opt = c, i, 1
+            elif c == best and c != float("inf"):
+                n_opt += 1
+                if s is None:
+                    s = int(state[agent])
+                s, u = next_double_from(s)
+                if u <= 1.0 / n_opt:
+                    pick = i
+        if s is not None:
+            state[agent] = s
+        out[r] = pick
     return out
 
 

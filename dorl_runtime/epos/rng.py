@@ -55,6 +55,14 @@ def _signed(value: int, bits: int) -> int:
     return value - (1 << bits) if value >= 1 << (bits - 1) else value
 
 
+def next_double_from(state: int) -> tuple[int, float]:
+    """(new state, `nextDouble()`) of a raw 48-bit LCG state, for scans in plain Python."""
+    state = (state * _MULT + _ADD) & _MASK
+    hi = state >> 22
+    state = (state * _MULT + _ADD) & _MASK
+    return state, ((hi << 27) + (state >> 21)) * _DOUBLE_UNIT
+
+
 class JavaRandom:
     """`java.util.Random` with the calls EPOS needs; `random(n)` draws n doubles at once."""
 
