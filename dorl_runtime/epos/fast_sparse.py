@@ -139,8 +139,11 @@ class SparseRun:
             prev_sel = sel.copy()
             held_prev, new = held, spare
             agg, prev_agg = prev_agg, agg
-            self.lin_w[:, 2] = G
-            gm = (G.sum(), float(G @ G), float(G @ self.goal))
+            if self.shortcut:
+                self.G_minus_g, gm = G - self.goal, None
+            else:
+                self.lin_w[:, 2] = G
+                gm = (G.sum(), float(G @ G), float(G @ self.goal))
             for gr in self.groups:
                 if gr.inner:
                     take = self._children(gr, held_prev, new, agg, prev_agg, gm, gd, gq, n, fresh)
@@ -184,14 +187,13 @@ class SparseRun:
             vec = nc[:, :, :D].sum(axis=1)
         else:
             d = nc[:, :, :D] - pc[:, :, :D]  # zero for a missing or unchanged child
-            lin = d @ self.lin_w  # (B, k, 3): Σd, Σg·d, ΣG·d
             gram = np.einsum("bid,bjd->bij", d, d)
             quad = np.add.reduce((self.bits @ gram) * self.bits, axis=-1)  # (B, C): bᵀ·Gram·b
-            lc = self.bits @ lin  # (B, C, 3)
             if self.shortcut:
-                # ‖x − g‖² less what every combination shares: same order, same ties
-                obj = quad + 2.0 * (lc[:, :, 2] - lc[:, :, 1])
+                # ‖x − g‖² less what every combination shares, ‖G − g‖²: same order, same ties
+                obj = quad + 2.0 * (np.einsum("bkd,d->bk", d, self.G_minus_g) @ self.bits.T)
             else:
+                lc = self.bits @ (d @ self.lin_w)  # (B, C, 3): Σ, Σg·, ΣG· of each combination
                 obj = self.model.from_moments(gm[0] + lc[:, :, 0], gm[1] + 2.0 * lc[:, :, 2] + quad,
                                               gm[2] + lc[:, :, 1])
             if self.weighted:
