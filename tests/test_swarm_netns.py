@@ -10,7 +10,7 @@ import pytest
 
 from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.swarm.faults import parse_plan
-from dorl_runtime.swarm.netns import Topology, netem_available, netns_supported
+from dorl_runtime.swarm.netns import Topology, netns_supported
 from dorl_runtime.swarm.orchestrator import Swarm, SwarmSpec
 from dorl_runtime.swarm.synthetic import write_dataset
 
@@ -63,16 +63,27 @@ def test_partition_and_heal_during_a_run(tmp_path):
     assert _leftover_namespaces(tag) == []
 
 
-@pytest.mark.skipif(netem_available(), reason="this kernel has netem: delay and loss are applied")
-def test_delay_without_netem_is_reported_not_fatal(tmp_path):
-    ds = write_dataset(tmp_path / "ds", agents=3, plans=4, dim=16)
-    plan = parse_plan({"fault": [{"action": "delay", "at_s": 0.0, "agents": [1], "delay_ms": 20}]}, [0, 1, 2])
-    spec = SwarmSpec(str(ds), [0, 1, 2], EposConfig(iterations=20, timeout=1.0), faults=plan)
+def test_delay_and_loss_slow_the_run_but_change_no_selection(tmp_path):
+    # GIVEN run 0 clean, then run 1 with the root's link delayed by 25 ms each way and 20 % of
+    # a leaf's frames lost (netem where the kernel has it; else a relay and a BPF classifier)
+    ds = write_dataset(tmp_path / "ds", agents=AGENTS, plans=6, dim=32, seed=8)
+    plan = parse_plan({"fault": [
+        {"action": "delay", "run": 1, "at_s": 0.0, "agents": ["root"], "delay_ms": 25},
+        {"action": "loss", "run": 1, "at_s": 0.0, "agents": [0], "loss_pct": 20},
+    ]}, list(range(AGENTS)))
+    cfg = EposConfig(iterations=30, seed=6, timeout=2.0)
+    spec = SwarmSpec(str(ds), list(range(AGENTS)), cfg, faults=plan, run_timeout_s=90)
 
     async def go():
         async with Swarm(spec) as sw:
-            return await sw.run()
+            return await sw.run(), await sw.run()
 
-    report = asyncio.run(go())
-    assert report.completed
-    assert "netem" in (report.faults[0].skipped or "")
+    clean, faulty = asyncio.run(go())
+    assert clean.completed and faulty.completed
+    assert all(f.applied_t is not None for f in faulty.faults), [f.skipped for f in faulty.faults]
+    methods = {f.fault.action: f.method for f in faulty.faults}
+    assert methods["delay"] in ("netem", "relay") and methods["loss"] in ("netem", "bpf-loss")
+    # THEN TCP and the bounded waits hide the faults from EPOS: the same selections, only later
+    assert faulty.selected == clean.selected
+    lat = lambda r: sorted(b - a for a, b in zip(r.iteration_t, r.iteration_t[1:]))[len(r.iteration_t) // 2]
+    assert lat(faulty) > lat(clean) + 0.025  # at least one delayed hop more per iteration

@@ -13,7 +13,9 @@
 
 Kill and freeze use signals on the agent process; partition, delay and loss act on the agent's
 veth link and need the swarm to run on network namespaces (`dorl swarm up --netns`, implied by
-a plan that uses them).
+a plan that uses them): partition sets the link down, delay and loss use `tc netem`, or — on a
+kernel without netem — a delaying relay and a classic-BPF random-drop classifier (netns.py,
+relay.py).
 """
 
 from __future__ import annotations

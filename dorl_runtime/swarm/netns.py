@@ -7,8 +7,9 @@ agent) and each agent's link can be cut (`ip link set down`), slowed or made los
 which crosses namespaces and stays off the measured links.
 
 Addresses are 10.213.X.Y inside namespaces this module creates and deletes; nothing is
-reachable from outside them. Needs root and `ip`; `tc netem` needs CONFIG_NET_SCH_NETEM in the
-kernel (`netem_available()` probes it; partitions work without it).
+reachable from outside them. Needs root and `ip`/`tc`. `tc netem` needs CONFIG_NET_SCH_NETEM
+(`netem_available()` probes it); without it loss is made with a classic-BPF classifier and delay
+by a user-space relay (see `Topology.shape`).
 """
 
 from __future__ import annotations
@@ -158,22 +159,48 @@ class Topology:
         _ip(["link", "set", link.router_if, "up"], self.router_ns)
         _ip(["link", "set", "eth0", "up"], link.netns)
 
-    def shape(self, agent: int, delay_ms: float = 0.0, loss_pct: float = 0.0) -> None:
-        """netem on both ends of the link: +delay_ms each way, loss_pct % of frames each way."""
-        if not netem_available():
-            raise NetnsError(
-                "tc netem is not available in this kernel (CONFIG_NET_SCH_NETEM is off); "
-                "delay and loss faults need it — partitions, kills and freezes do not"
-            )
+    def shape(self, agent: int, delay_ms: float = 0.0, loss_pct: float = 0.0) -> str:
+        """Slow or thin the agent's link in both directions; returns the method used.
+
+        With netem: `tc qdisc netem delay/loss` on both ends. Without it (CONFIG_NET_SCH_NETEM
+        off), loss still happens in the kernel: a classic-BPF classifier on each end's egress
+        draws a random number per frame (SKF_AD_RANDOM) and redirects loss_pct % of the frames
+        to a veth whose peer is down, where they die. Delay has no in-kernel fallback here;
+        `dorl_runtime.swarm.relay` delays the agent's TCP stream in user space instead.
+        """
         link = self.links[agent]
-        spec = ["netem", "delay", f"{delay_ms}ms", "loss", f"{loss_pct}%"]
-        _tc(["qdisc", "replace", "dev", link.router_if, "root", *spec], self.router_ns)
-        _tc(["qdisc", "replace", "dev", "eth0", "root", *spec], link.netns)
+        if netem_available():
+            spec = ["netem", "delay", f"{delay_ms}ms", "loss", f"{loss_pct}%"]
+            _tc(["qdisc", "replace", "dev", link.router_if, "root", *spec], self.router_ns)
+            _tc(["qdisc", "replace", "dev", "eth0", "root", *spec], link.netns)
+            return "netem"
+        if delay_ms > 0:
+            raise NetnsError(
+                "tc netem is not available in this kernel (CONFIG_NET_SCH_NETEM is off) and this "
+                "agent's traffic does not go through a delay relay"
+            )
+        self._bpf_loss(self.router_ns, link.router_if, loss_pct)
+        self._bpf_loss(link.netns, "eth0", loss_pct)
+        return "bpf-loss"
+
+    def _bpf_loss(self, netns: str, dev: str, loss_pct: float) -> None:
+        # A black hole per namespace: frames redirected to bh0 are dropped (its peer is down).
+        if not _ip(["-br", "link", "show", "dev", "dlbh0"], netns, check=False):
+            _ip(["link", "add", "dlbh0", "type", "veth", "peer", "name", "dlbh1"], netns)
+            _ip(["link", "set", "dlbh0", "up"], netns)
+        _tc(["qdisc", "replace", "dev", dev, "clsact"], netns)
+        _tc(["filter", "del", "dev", dev, "egress"], netns, check=False)
+        keep = int(round((1.0 - loss_pct / 100.0) * 0xFFFFFFFF))
+        # ld rand; if A >= keep → match (drop) else no match; classic BPF, run per frame.
+        code = f"4,32 0 0 {0xFFFFF038},53 0 1 {keep},6 0 0 {0xFFFFFFFF},6 0 0 0,"
+        _tc(["filter", "add", "dev", dev, "egress", "bpf", "bytecode", code,
+             "action", "mirred", "egress", "redirect", "dev", "dlbh0"], netns)
 
     def unshape(self, agent: int) -> None:
         link = self.links[agent]
-        _tc(["qdisc", "del", "dev", link.router_if, "root"], self.router_ns, check=False)
-        _tc(["qdisc", "del", "dev", "eth0", "root"], link.netns, check=False)
+        for ns, dev in ((self.router_ns, link.router_if), (link.netns, "eth0")):
+            _tc(["qdisc", "del", "dev", dev, "root"], ns, check=False)
+            _tc(["qdisc", "del", "dev", dev, "clsact"], ns, check=False)
 
     def link_bytes(self) -> dict[int, tuple[int, int]]:
         """{agent: (bytes router → agent, bytes agent → router)} from the router-side veths."""

@@ -37,6 +37,7 @@ from dorl_runtime.swarm.procs import Child, Children, dorl_command
 from dorl_runtime.swarm.wirebytes import TcpMeter
 
 log = get_logger("dorl.swarm")
+RELAY_PORT = 7448  # delay relays listen here, on each agent's router-side veth address
 
 
 class SwarmError(RuntimeError):
@@ -83,12 +84,13 @@ class FaultRecord:
     resume_s: float | None = None
     repair_s: float | None = None
     epoch: int | None = None  # the view epoch in which the survivors noticed this fault
+    method: str | None = None  # how a network fault was made: netem, bpf-loss, relay, link-down
 
     def to_json(self) -> dict:
         return {
             "action": self.fault.action, "agents": self.targets, "plan_index": self.fault.index,
             "at_s": self.fault.at_s, "at_iteration": self.fault.at_iteration,
-            "applied": self.applied_t is not None, "skipped": self.skipped,
+            "applied": self.applied_t is not None, "skipped": self.skipped, "method": self.method,
             "detect_s": self.detect_s, "resume_s": self.resume_s, "repair_s": self.repair_s,
         }
 
@@ -169,6 +171,7 @@ class Swarm:
         self._listeners: list[asyncio.Queue] = []
         self._pump: asyncio.Task | None = None
         self.run_counter = 0
+        self.relays: dict = {}  # agent → DelayRelay, where delay faults need one (no netem)
 
     # --- bring-up -------------------------------------------------------------------------------
 
@@ -206,6 +209,8 @@ class Swarm:
             self.port = free_port()
             listen = [f"tcp/127.0.0.1:{self.port}"]
         listen.append(f"unixsock-stream/{self.socket_path}")
+        if self.topology is not None:
+            await self._start_relays()
         argv = dorl_command("router", "--lease-ms", str(spec.lease_ms), *sum((["--listen", l] for l in listen), []))
         import subprocess
 
@@ -222,6 +227,23 @@ class Swarm:
         for a in spec.agents:
             self.spawn_agent(a)
         await self.wait_formed(spec.agents, spec.ready_timeout_s)
+
+    async def _start_relays(self) -> None:
+        from dorl_runtime.swarm.netns import netem_available
+        from dorl_runtime.swarm.relay import DelayRelay
+
+        faults = self.spec.faults.faults if self.spec.faults else ()
+        delayed = [f for f in faults if f.action == "delay"]
+        if not delayed or netem_available():
+            return
+        victims: set[int] = set()
+        for f in delayed:
+            victims |= set(self.spec.agents) if "root" in f.agents else {int(a) for a in f.agents}
+        for a in sorted(victims):
+            link = self.topology.links[a]
+            relay = DelayRelay(self.topology.router_ns, (link.router_addr, RELAY_PORT), ("127.0.0.1", self.port))
+            await relay.start()
+            self.relays[a] = relay
 
     async def _attach(self) -> None:
         """Join a running swarm as an observer and wait until its agents form the tree."""
@@ -253,7 +275,9 @@ class Swarm:
 
     def agent_argv(self, agent: int) -> list[str]:
         spec = self.spec
-        if self.topology is not None:
+        if agent in self.relays:
+            endpoint = f"tcp/{self.topology.links[agent].router_addr}:{RELAY_PORT}"
+        elif self.topology is not None:
             endpoint = f"tcp/{self.topology.links[agent].router_addr}:{self.port}"
         else:
             endpoint = f"tcp/127.0.0.1:{self.port}"
@@ -552,14 +576,22 @@ class Swarm:
                     if f.action == "partition":
                         topo.partition(a)
                         cut.add(a)
+                        rec.method = "link-down"
                     elif f.action == "heal":
                         topo.heal(a)
                         cut.discard(a)
+                        rec.method = "link-up"
                     elif f.action == "delay":
-                        topo.shape(a, delay_ms=f.delay_ms)
+                        if a in self.relays:
+                            self.relays[a].set_delay(f.delay_ms)
+                            rec.method = "relay"
+                        else:
+                            rec.method = topo.shape(a, delay_ms=f.delay_ms)
                     elif f.action == "loss":
-                        topo.shape(a, loss_pct=f.loss_pct)
+                        rec.method = topo.shape(a, loss_pct=f.loss_pct)
                     elif f.action == "clear":
+                        if a in self.relays:
+                            self.relays[a].set_delay(0.0)
                         topo.unshape(a)
         except Exception as err:  # a fault that cannot be applied is reported, not fatal
             rec.skipped = str(err)
@@ -610,6 +642,9 @@ class Swarm:
         if self.session is not None:
             self.session.close()
             self.session = None
+        for relay in self.relays.values():
+            await relay.close()
+        self.relays.clear()
         if self.topology is not None:
             self.topology.close()
             self.topology = None
