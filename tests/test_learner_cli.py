@@ -114,3 +114,35 @@ def test_bad_input_is_one_clear_line(tmp_path):
     cfg.write_text("drones = 3\n[learner]\nepochs = 0\n")
     assert_one_clear_line(dorl("train", "--config", str(cfg), "--out", str(tmp_path / "r"), check=False),
                           "c.toml", "epochs", "greater than or equal to 1")
+
+
+def test_first_ctrl_c_stops_at_an_update_boundary_with_a_checkpoint(tmp_path):
+    import os
+    import signal
+    import time
+
+    from dorl_runtime.coordinator.trainer import load_checkpoint
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dorl_runtime", "train", "--episodes", "100000", "--out", str(out), "--selector",
+         "sequential-greedy", "--no-progress", *TINY, *TINY_LEARNER, "--set", "learner.workers=2",
+         "--set", "learner.eval_interval=0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "train.csv").exists() or len((out / "train.csv").read_text().splitlines()) < 3:
+            assert proc.poll() is None, proc.communicate()[1]
+            assert time.monotonic() < deadline, "training did not start"
+            time.sleep(0.2)
+        # as a terminal's Ctrl-C: to the whole process group, workers included (they ignore it)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    with (out / "train.csv").open() as f:
+        last = int(list(csv.DictReader(f))[-1]["episode"])
+    assert load_checkpoint(out)["episode"] == last

@@ -14,6 +14,7 @@ so which process steps it changes nothing in the results.
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import time
 import traceback
 from collections.abc import Sequence
@@ -116,6 +117,9 @@ class _Slot:
 
 def _worker_main(conn, cfg_json: str, values: np.ndarray, selector: str, random_destinations: bool, n: int) -> None:
     """A worker process: owns n worlds, answers reset/step/timings until told to close."""
+    # Ctrl-C reaches the whole process group; the trainer decides when to stop and closes its
+    # workers itself, so a worker must not die mid-rollout from the user's first Ctrl-C
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         cfg = ScenarioConfig.model_validate_json(cfg_json)
         slots = [_Slot(cfg, values, selector, random_destinations) for _ in range(n)]
