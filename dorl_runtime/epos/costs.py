@@ -128,12 +128,16 @@ def local_cost_sum(dsum: float, dsq: float, n: int) -> tuple[float, float]:
     return dsum / n, math.sqrt(diff) if diff >= 1e-9 else 0.0
 
 
-def objective(g, dsum, dsq, n, alpha, beta):
+def objective(g, dsum, dsq, n, alpha, beta, *, any_alpha: bool = True):
     """(1 − α − β)·G + α·unfairness + β·(Σ local / n); the global cost alone when α = β = 0.
 
-    Written in the reference's operation order so exact ties stay exact ties.
+    Written in the reference's operation order so exact ties stay exact ties. `any_alpha=False`
+    (every α is 0) skips the unfairness term: 0·u = +0.0 and x + 0.0 = x, so the bits are the same.
     """
-    combined = (1.0 - alpha - beta) * g + alpha * unfairness(dsum, dsq, n) + beta * (dsum / n)
+    combined = (1.0 - alpha - beta) * g
+    if any_alpha:
+        combined = combined + alpha * unfairness(dsum, dsq, n)
+    combined = combined + beta * (dsum / n)
     return np.where((np.asarray(alpha) > 0) | (np.asarray(beta) > 0), combined, g)
 
 

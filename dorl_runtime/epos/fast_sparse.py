@@ -75,6 +75,7 @@ class SparseRun:
         alpha, beta = config.weights(self.u)
         self.alpha, self.beta = alpha[self.pidx], beta[self.pidx]
         self.weighted = bool(np.any(self.alpha > 0) or np.any(self.beta > 0))
+        self.any_alpha = bool(np.any(self.alpha > 0))
         self.bank = JavaRandomBank([agent_seed(config.seed, a) for a in self.order])
         self.goal = self.model.goal if self.model.goal is not None else np.zeros(self.dim)
         self.bits = combination_bits(self.k).astype(np.float64)  # (C, k)
@@ -95,7 +96,10 @@ class SparseRun:
         bound = self.dim * (2.0 * self.u * peak + float(np.abs(self.goal).max(initial=0.0))) ** 2
         # rmse and sqr rise with the squared error: while squared errors are exact integers that
         # stay distinct through /D and sqrt, comparing them picks the same plans and the same ties
-        self.shortcut = not self.weighted and self.model.name in ("rmse", "sqr") and bound < _SHORTCUT_LIMIT
+        # rmse and sqr are functions of the squared error alone, an exact integer here: it is
+        # assembled from per-agent and per-plan parts (any order gives the same integer)
+        self.sq_form = self.model.name in ("rmse", "sqr") and bound < _SHORTCUT_LIMIT
+        self.shortcut = self.sq_form and not self.weighted
         for gr in self.groups:  # (Σp² − 2Σg·p)/2 per plan, folded once
             gr.half_plan_sq = 0.5 * (gr.batch.s2 - 2.0 * gr.batch.sw)
         self.lin_w = np.zeros((self.dim, 3))  # columns: 1, g, G (G refreshed each iteration)
@@ -139,8 +143,10 @@ class SparseRun:
             prev_sel = sel.copy()
             held_prev, new = held, spare
             agg, prev_agg = prev_agg, agg
-            if self.shortcut:
+            if self.sq_form:
                 self.G_minus_g, gm = G - self.goal, None
+                r = self.G_minus_g
+                self.sq_G = float(np.einsum("i,i->", r, r))  # ‖G − g‖²
             else:
                 self.lin_w[:, 2] = G
                 gm = (G.sum(), float(G @ G), float(G @ self.goal))
@@ -189,9 +195,11 @@ class SparseRun:
             d = nc[:, :, :D] - pc[:, :, :D]  # zero for a missing or unchanged child
             gram = np.einsum("bid,bjd->bij", d, d)
             quad = np.add.reduce((self.bits @ gram) * self.bits, axis=-1)  # (B, C): bᵀ·Gram·b
-            if self.shortcut:
-                # ‖x − g‖² less what every combination shares, ‖G − g‖²: same order, same ties
+            if self.sq_form:
                 obj = quad + 2.0 * (np.einsum("bkd,d->bk", d, self.G_minus_g) @ self.bits.T)
+                if not self.shortcut:  # the cost itself: ‖x − g‖² = ‖G − g‖² + 2⟨G − g, Σd⟩ + ‖Σd‖²
+                    obj = self._from_sq(obj + self.sq_G)
+                # else ‖x − g‖² less what every combination shares: same order, same ties
             else:
                 lc = self.bits @ (d @ self.lin_w)  # (B, C, 3): Σ, Σg·, ΣG· of each combination
                 obj = self.model.from_moments(gm[0] + lc[:, :, 0], gm[1] + 2.0 * lc[:, :, 2] + quad,
@@ -213,6 +221,13 @@ class SparseRun:
         mine[:, D + 1 :] = acc
         return take
 
+    def _from_sq(self, sq: np.ndarray) -> np.ndarray:
+        """rmse or sqr from an exact squared error, as `GlobalCost.from_moments` computes them."""
+        if self.model.name == "sqr":
+            return sq
+        sq /= float(self.dim)
+        return np.sqrt(sq, out=sq)
+
     def _weigh_combinations(self, gr, obj, nc, pc, gd, gq, n):
         D, g, size = self.dim, gr.pos, gr.b - gr.a
         others_d, others_q = np.full(size, gd), np.full(size, gq)
@@ -224,7 +239,7 @@ class SparseRun:
             combo_d += np.where(on, nc[:, j, D + 1][:, None], pc[:, j, D + 1][:, None])
             combo_q += np.where(on, nc[:, j, D + 2][:, None], pc[:, j, D + 2][:, None])
         return objective(obj, others_d[:, None] + combo_d, others_q[:, None] + combo_q,
-                         n[g][:, None], self.alpha[g][:, None], self.beta[g][:, None])
+                         n[g][:, None], self.alpha[g][:, None], self.beta[g][:, None], any_alpha=self.any_alpha)
 
     def _plans(self, gr: _Group, G, held_prev, agg, prev_agg, gd, gq, prev_sel, n, sel, new) -> None:
         a, b, batch, rows, ext, D = gr.a, gr.b, gr.batch, gr.rows, gr.ext, self.dim
@@ -240,11 +255,17 @@ class SparseRun:
             # bracket is the same for all of an agent's plans, so the rest orders them, ties included
             obj = dots + gr.half_plan_sq
         else:
-            b1 = base.sum(axis=1)
             b2 = np.einsum("ij,ij->i", base, base)
             bg = np.einsum("ij,j->i", base, self.goal)  # (numpy's matrix-vector product is slower here)
-            obj = self.model.from_moments(b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2,
-                                          bg[:, None] + batch.sw)
+            if self.sq_form:
+                dots += gr.half_plan_sq
+                dots *= 2.0
+                dots += (b2 - 2.0 * bg + self.model.gg)[:, None]
+                obj = self._from_sq(dots)
+            else:
+                b1 = np.add.reduce(base, axis=1)
+                obj = self.model.from_moments(b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2,
+                                              bg[:, None] + batch.sw)
             if self.weighted:
                 prev = prev_sel[a:b]
                 prev_own = np.where(prev >= 0, batch.local[rows, np.maximum(prev, 0)], 0.0)
@@ -252,7 +273,8 @@ class SparseRun:
                 cur_q = gq - prev_agg[a:b, D + 2] + mine[:, D + 2] - prev_own * prev_own
                 loc = batch.local
                 obj = objective(obj, cur_d[:, None] + loc, cur_q[:, None] + loc * loc,
-                                n[a:b][:, None], self.alpha[a:b][:, None], self.beta[a:b][:, None])
+                                n[a:b][:, None], self.alpha[a:b][:, None], self.beta[a:b][:, None],
+                                any_alpha=self.any_alpha)
         if batch.valid is not None:
             obj = np.where(batch.valid, obj, np.inf)
         chosen = reservoir_argmin_rows(obj, self.bank, gr.pos)
