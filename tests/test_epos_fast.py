@@ -56,3 +56,17 @@ def test_arithmetic_can_be_chosen():
         assert run_fast(problem, config).selected == run_cores(problem, config).selected
     with pytest.raises(ValueError, match="arithmetic"):
         EposConfig(arithmetic="fast")
+
+
+def test_storage_never_changes_a_decision_under_reference_arithmetic():
+    # sparse plans and the same plans stored densely: identical runs, on the cores and fast path
+    from dorl_runtime.epos.plans import PlanSet
+    from dorl_runtime.epos.problem import EposProblem
+
+    problem = random_problem(15, 6, 20, seed=5)
+    dense = EposProblem(tuple(PlanSet.from_dense(p.as_dense(), p.costs) for p in problem.plans), problem.goal)
+    for gc in ("rmse", "var", "epos-rmse"):
+        config = EposConfig(global_cost=gc, arithmetic="reference", iterations=10, beta=0.2)
+        a, b, c = run_cores(problem, config), run_cores(dense, config), run_fast(problem, config)
+        assert a.selected == b.selected == c.selected
+        assert a.global_cost == b.global_cost == c.global_cost

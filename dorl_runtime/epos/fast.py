@@ -187,9 +187,9 @@ def _run_generic(problem: EposProblem, config: EposConfig, *, measure_bytes: boo
 
 def _batches(pos: np.ndarray, plans, local, model) -> list[tuple[np.ndarray, PlanBatch]]:
     sets = [plans[p] for p in pos]
-    if all(s.sparse for s in sets):
+    if model.integral and all(s.sparse for s in sets):
         return [(pos, PlanBatch.build(sets, [local[p] for p in pos], model))]
-    if any(s.sparse for s in sets):
+    if model.integral and any(s.sparse for s in sets):
         return [(pos[i : i + 1], PlanBatch.single(s, local[p], model)) for i, (s, p) in enumerate(zip(sets, pos))]
     per = max(len(s) for s in sets) * sets[0].dim
     step = max(1, _DENSE_BATCH_ELEMENTS // per)

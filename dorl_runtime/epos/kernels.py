@@ -184,7 +184,7 @@ class PlanBatch:
             size = len(ps)
             local[r, :size], s1[r, :size], s2[r, :size], sw[r, :size] = lc, c1, c2, cw
             valid[r, :size] = True
-        if all(p.sparse for p in plan_sets):
+        if model.integral and all(p.sparse for p in plan_sets):
             kmax = max(p.idx.shape[1] for p in plan_sets)
             idx = np.full((b, lmax, kmax), dim, dtype=np.int64)
             val = np.zeros((b, lmax, kmax))
@@ -194,21 +194,25 @@ class PlanBatch:
             flat = idx + (np.arange(b) * (dim + 1))[:, None, None]
             unit = all(p.unit for p in plan_sets)
             return cls(dim, local, s1, s2, sw, valid if padded else None, flat, None if unit else val)
-        if any(p.sparse for p in plan_sets):
+        if model.integral and any(p.sparse for p in plan_sets):
             raise ValueError("a batch must be all sparse or all dense plans")
         dense = np.zeros((b, lmax, dim))
         for r, ps in enumerate(plan_sets):
-            dense[r, : len(ps)] = ps.dense
+            dense[r, : len(ps)] = ps.as_dense()
         return cls(dim, local, s1, s2, sw, valid if padded else None, dense=dense)
 
     @classmethod
     def single(cls, ps: PlanSet, local: np.ndarray, model: GlobalCost) -> PlanBatch:
-        """A batch of one, sharing the plan set's arrays (what an agent core uses)."""
+        """A batch of one, sharing the plan set's arrays (what an agent core uses).
+
+        Sparse plans are scored sparsely only under integer arithmetic; under the reference's,
+        they are scored as the dense plans they stand for, so storage never changes a decision.
+        """
         c1, c2, cw = ps.constants(model)
-        if ps.sparse:
+        if ps.sparse and model.integral:
             return cls(ps.dim, local[None], c1[None], c2[None], cw[None], None,
                        ps.idx[None], None if ps.unit else ps.val[None])
-        return cls(ps.dim, local[None], c1[None], c2[None], cw[None], None, dense=ps.dense[None])
+        return cls(ps.dim, local[None], c1[None], c2[None], cw[None], None, dense=ps.as_dense()[None])
 
     def add_selected(self, target: np.ndarray, sel: np.ndarray, sign: float = 1.0) -> None:
         """target[b] += sign·(plan sel[b] of agent b), in place; rows with sel < 0 are left alone."""

@@ -96,6 +96,19 @@ class PlanSet:
             a.setflags(write=False)
         return cls(dim=dim, costs=costs, idx=idx, val=val, unit=unit)
 
+    def as_dense(self) -> np.ndarray:
+        """All plans as an (L, dim) float64 matrix (built once for sparse sets, then cached)."""
+        if self.dense is not None:
+            return self.dense
+        hit = self._cache.get("dense")
+        if hit is None:
+            hit = np.zeros((len(self), self.dim + 1))
+            np.add.at(hit, (np.arange(len(self))[:, None], self.idx), self.val)
+            hit = hit[:, : self.dim].copy()
+            hit.setflags(write=False)
+            self._cache["dense"] = hit
+        return hit
+
     def vector(self, l: int) -> np.ndarray:
         """Plan l as a dense float64 vector (a fresh array)."""
         if self.dense is not None:
