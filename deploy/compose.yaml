@@ -19,7 +19,9 @@ services:
   agent:
     image: dorl-runtime:latest
     depends_on: [router]
-    command: ["agent", "--id", "auto", "--id-offset", "-1", "--connect", "tcp/router:7447",
+    # The lean agent entry point (`dorl agent`'s options without the rest of the CLI): ~60 MB.
+    entrypoint: ["python", "-m", "dorl_runtime.agent"]
+    command: ["--id", "auto", "--id-offset", "-1", "--connect", "tcp/router:7447",
               "--swarm", "demo", "--dataset", "/data"]
     environment: *auth
     volumes: ["${DORL_DATASET:-./dataset}:/data:ro"]

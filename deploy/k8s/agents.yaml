@@ -17,7 +17,9 @@ spec:
       containers:
         - name: agent
           image: dorl-runtime:latest
-          args: ["agent", "--id", "auto", "--connect", "tcp/dorl-router:7447", "--swarm", "demo",
+          # The lean agent entry point (`dorl agent`'s options without the rest of the CLI): ~60 MB.
+          command: ["python", "-m", "dorl_runtime.agent"]
+          args: ["--id", "auto", "--connect", "tcp/dorl-router:7447", "--swarm", "demo",
                  "--dataset", "/data"]
           envFrom:
             - secretRef: { name: dorl-swarm-credentials }

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dorl_runtime.agent.envelope import Envelope, Kind, Rejected, pack_map, unpack_map
+from dorl_runtime.agent.envelope import Envelope, Kind, Rejected, open_envelope, pack_map, unpack_map
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.membership import Membership, View
 from dorl_runtime.agent.meter import Meter
@@ -168,8 +168,6 @@ class AgentRuntime:
 
     def on_payload(self, channel: str, key: str, payload: bytes) -> None:
         """One sample from a subscriber; remote input never raises."""
-        from dorl_runtime.agent.envelope import open_envelope
-
         self.meter.received(key, len(payload))
         try:
             env = open_envelope(payload, self.keys.swarm)

@@ -102,18 +102,23 @@ def run(args: argparse.Namespace) -> int:
         raise
 
 
+def standalone_parser() -> argparse.ArgumentParser:
+    """The parser of `python -m dorl_runtime.agent`: `dorl agent`'s options alone."""
+    parser = argparse.ArgumentParser(prog="python -m dorl_runtime.agent")
+    parser.add_argument("--log-json", action="store_true")
+    parser.add_argument("--log-level", default="info")
+    sub = parser.add_subparsers(dest="command", required=True)
+    register(sub)
+    return parser
+
+
 def main_standalone(argv=None) -> int:
     """`python -m dorl_runtime.agent ...`: the agent without the rest of the CLI (smaller RSS)."""
     import sys
 
     from dorl_runtime.logs import configure_logging
 
-    parser = argparse.ArgumentParser(prog="python -m dorl_runtime.agent")
-    parser.add_argument("--log-json", action="store_true")
-    parser.add_argument("--log-level", default="info")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register(sub)
-    args = parser.parse_args(["agent", *(sys.argv[1:] if argv is None else argv)])
+    args = standalone_parser().parse_args(["agent", *(sys.argv[1:] if argv is None else argv)])
     configure_logging(args.log_json, args.log_level)
     try:
         return int(args.func(args) or 0)

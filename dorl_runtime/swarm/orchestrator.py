@@ -371,7 +371,7 @@ class Swarm:
         self.run_counter = run + 1
         # A restarted or unfrozen agent must be back in every view before the run starts.
         members = self.alive_agents()
-        cut = set()
+        cut: set[int] = set()  # agents behind a cut link right now
         await self.wait_formed(members, spec.ready_timeout_s)
         report = RunReport(run)
         faults = spec.faults.for_run(run) if spec.faults else []
@@ -625,7 +625,6 @@ class Swarm:
             except Exception:
                 pass
         # Stop the children first: the session's close would otherwise wait on their links.
-        await asyncio.get_running_loop().run_in_executor(None, lambda: None)
         self.children.stop_all()
         if self._pump is not None:
             self._pump.cancel()
