@@ -170,7 +170,7 @@ class SparseRun:
                 res.bytes += self.on_iteration(self, it, G, gd, gq)
             held, spare = new, held_prev
             if not fresh:
-                rev = np.flatnonzero(~kept)
+                rev = (~kept).nonzero()[0]
                 if rev.size:
                     held[rev], agg[rev], sel[rev] = held_prev[rev], prev_agg[rev], prev_sel[rev]
             res.record(model, G, gd, gq, u, sel[self.problem_order].tolist())
