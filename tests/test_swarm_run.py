@@ -176,6 +176,8 @@ def test_hostile_payloads_change_nothing(swarm, dataset):
     payloads = list(_hostile_payloads(sw, rng, 4000))
     opts = ZenohOptions(mode="client", connect=(f"unixsock-stream/{sw.socket_path}",), credentials=sw.creds)
     with open_session(opts) as s:
+        # malformed liveliness tokens under the swarm's prefix: not agents, never members
+        bad_tokens = [s.liveliness().declare_token(f"{sw.keys.prefix}/alive/{k}") for k in ("zz/1", "4/x", "-/-")]
         go = threading.Event()
 
         def flood():
@@ -197,6 +199,8 @@ def test_hostile_payloads_change_nothing(swarm, dataset):
             t.join(30)
         # flood whatever is left after the run too: agents must survive it idle
         after = loop.run_until_complete(sw.run())
+        for tok in bad_tokens:
+            tok.undeclare()
     # THEN the run finished with the right selections, and agents counted what they refused
     ref = _reference(dataset)
     for r in (report, after):
@@ -205,3 +209,4 @@ def test_hostile_payloads_change_nothing(swarm, dataset):
     rejected = sum(report.rejected.values())
     assert rejected > 0, report.rejected
     assert {"not-msgpack", "wrong-swarm"} <= set(report.rejected) | set(after.rejected)
+    assert report.survivors == after.survivors == list(range(AGENTS))

@@ -426,12 +426,16 @@ class AgentRuntime:
     # --- effects --------------------------------------------------------------------------------
 
     def _apply(self, st: RunState, effects) -> None:
+        vectors: dict[int, list] = {}  # a node's Downs to its children share one response array
         for eff in effects:
             if isinstance(eff, Send):
                 msg = eff.message
                 phase = "up" if isinstance(msg, Up) else "down"
+                vec = vectors.get(id(msg.response))
+                if vec is None:
+                    vec = vectors[id(msg.response)] = wire.encode_vector(msg.response)
                 self._put_env(Kind.EPOS, eff.to, phase, msg.run, msg.epoch, st.view.digest,
-                              msg.iteration, wire.encode(msg))
+                              msg.iteration, wire.encode(msg, vector=vec))
             elif isinstance(eff, SetTimer):
                 token = ("core", st.run, eff.key)
                 self._timers.add(token)
