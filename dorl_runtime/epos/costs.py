@@ -144,15 +144,20 @@ def objective(g, dsum, dsq, n, alpha, beta, *, any_alpha: bool = True):
 # --- the forms agents decide with ----------------------------------------------------------------
 
 
-def seq_sum(a: np.ndarray) -> np.ndarray:
-    """Left-to-right sum over the last axis, as a Java for-loop adds (numpy's sum is pairwise)."""
-    return a.cumsum(axis=-1)[..., -1]
+def seq_sum(a: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Left-to-right sum over one axis, as a Java for-loop adds (numpy's sum over the innermost
+    axis is pairwise). Over axis 0 of a C-contiguous array numpy's reduction already adds row
+    after row — the fast way, when the caller lays the summed axis out first."""
+    if axis == 0 and a.flags.c_contiguous:
+        return np.add.reduce(a, axis=0)
+    return np.moveaxis(a.cumsum(axis=axis), axis, -1)[..., -1]
 
 
-def _java_var(x: np.ndarray) -> np.ndarray:
-    mean = seq_sum(x) / x.shape[-1]
-    c = x - mean[..., None]
-    return seq_sum(c * c) / x.shape[-1]
+def _java_var(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    n = x.shape[axis]
+    mean = seq_sum(x, axis) / n
+    c = x - (mean[None] if axis == 0 else mean[..., None])
+    return seq_sum(c * c, axis) / n
 
 
 @dataclass(frozen=True, slots=True)
@@ -202,28 +207,35 @@ class GlobalCost:
 
     # --- direct, reference order ----------------------------------------------------------------
 
-    def direct(self, x: np.ndarray):
+    def direct(self, x: np.ndarray, axis: int = -1):
+        """Costs of responses laid along `axis` (-1, or 0 for a contiguous dims-first array)."""
         x = np.asarray(x, dtype=np.float64)
         n = float(self.dim)
         name = self.name
+        if axis == 0:  # vectors along axis 0 broadcast as columns, per-response scalars as rows
+            vec = lambda v: v.reshape((-1,) + (1,) * (x.ndim - 1))  # noqa: E731
+            per = lambda s: s[None]  # noqa: E731
+        else:
+            vec = lambda v: v  # noqa: E731
+            per = lambda s: s[..., None]  # noqa: E731
         if name == "var":
-            return _java_var(x)
+            return _java_var(x, axis)
         if name in ("rmse", "sqr"):
-            d = x - self.goal
-            sq = seq_sum(d * d)
+            d = x - vec(self.goal)
+            sq = seq_sum(d * d, axis)
             return sq if name == "sqr" else np.sqrt(sq / n)
         if name == "rss":
-            norm = np.sqrt(seq_sum(x * x))
-            d = x / (norm[..., None] + _EPS) - self.goal_unit
-            return seq_sum(d * d)
-        mean = seq_sum(x) / n
-        std = np.sqrt(_java_var(x))
+            norm = np.sqrt(seq_sum(x * x, axis))
+            d = x / per(norm + _EPS) - vec(self.goal_unit)
+            return seq_sum(d * d, axis)
+        mean = seq_sum(x, axis) / n
+        std = np.sqrt(_java_var(x, axis))
         if name == "xcorr":
-            total = seq_sum((x - mean[..., None]) * self.goal_centred)
+            total = seq_sum((x - per(mean)) * vec(self.goal_centred), axis)
             return -1.0 * (total / (n * self.goal_std * std + _EPS))
-        scaled = self.goal_centred * (std / (self.goal_std + _EPS))[..., None] + mean[..., None]
+        scaled = vec(self.goal_centred) * per(std / (self.goal_std + _EPS)) + per(mean)
         d = scaled - x  # epos-rmse
-        return np.sqrt(seq_sum(d * d) / n)
+        return np.sqrt(seq_sum(d * d, axis) / n)
 
     def __call__(self, x: np.ndarray):
         """The cost of dense responses in the form the agents decide with."""

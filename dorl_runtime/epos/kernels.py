@@ -169,6 +169,7 @@ class PlanBatch:
     flat_idx: np.ndarray | None = None  # (B, L, K) indices into base_ext.ravel(), sparse only
     val: np.ndarray | None = None  # (B, L, K), None when every value is 1
     dense: np.ndarray | None = None  # (B, L, D), dense only
+    dense_t: np.ndarray | None = None  # the same as (D, B, L), for scoring dims-first
 
     @classmethod
     def build(cls, plan_sets: Sequence[PlanSet], locals_: Sequence[np.ndarray], model: GlobalCost) -> PlanBatch:
@@ -199,7 +200,8 @@ class PlanBatch:
         dense = np.zeros((b, lmax, dim))
         for r, ps in enumerate(plan_sets):
             dense[r, : len(ps)] = ps.as_dense()
-        return cls(dim, local, s1, s2, sw, valid if padded else None, dense=dense)
+        return cls(dim, local, s1, s2, sw, valid if padded else None, dense=dense,
+                   dense_t=np.ascontiguousarray(dense.transpose(2, 0, 1)))
 
     @classmethod
     def single(cls, ps: PlanSet, local: np.ndarray, model: GlobalCost) -> PlanBatch:
@@ -212,7 +214,8 @@ class PlanBatch:
         if ps.sparse and model.integral:
             return cls(ps.dim, local[None], c1[None], c2[None], cw[None], None,
                        ps.idx[None], None if ps.unit else ps.val[None])
-        return cls(ps.dim, local[None], c1[None], c2[None], cw[None], None, dense=ps.as_dense()[None])
+        return cls(ps.dim, local[None], c1[None], c2[None], cw[None], None, dense=ps.as_dense()[None],
+                   dense_t=ps.as_dense_t())
 
     def add_selected(self, target: np.ndarray, sel: np.ndarray, sign: float = 1.0) -> None:
         """target[b] += sign·(plan sel[b] of agent b), in place; rows with sel < 0 are left alone."""
@@ -256,7 +259,11 @@ def score_plans(
     Dense plans are scored on the full responses in the reference's arithmetic; sparse ones from
     moments (exact for their integer values), touching only each plan's non-zeros.
     """
-    if plans.dense is not None:
+    if plans.dense_t is not None and not model.integral:
+        # x laid out dims-first, (D, B, L): the reference's left-to-right sums become plain
+        # row-after-row reductions, with no prefix-sum array
+        g = model.direct(base.T[:, :, None] + plans.dense_t, axis=0)
+    elif plans.dense is not None:
         g = model(base[:, None, :] + plans.dense)
     else:
         b1, b2, bw = model.moments(base)

@@ -109,6 +109,15 @@ class PlanSet:
             self._cache["dense"] = hit
         return hit
 
+    def as_dense_t(self) -> np.ndarray:
+        """The plans dims-first, (dim, 1, L), contiguous and cached (how the cores score them)."""
+        hit = self._cache.get("dense_t")
+        if hit is None:
+            hit = np.ascontiguousarray(self.as_dense().T[:, None, :])
+            hit.setflags(write=False)
+            self._cache["dense_t"] = hit
+        return hit
+
     def vector(self, l: int) -> np.ndarray:
         """Plan l as a dense float64 vector (a fresh array)."""
         if self.dense is not None:
