@@ -114,3 +114,28 @@ def test_kubernetes_flow_with_real_processes(tmp_path):
     for run in out["runs"]:
         assert run["completed"] and run["survivors"] == [0, 1, 2, 3]
         assert run["messages"] == 2 * 3 * 5
+
+
+def test_two_routers_one_swarm(tmp_path):
+    # GIVEN two routers joined to each other (two "sites") and agents split between them
+    ds = write_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
+    pa, pb = free_port(), free_port()
+    env = {**os.environ, "DORL_ZENOH_USER": "dorl", "DORL_ZENOH_PASSWORD": "two-sites"}
+    with Children() as kids:
+        ra = kids.spawn("ra", dorl_command("router", "--listen", f"tcp/127.0.0.1:{pa}"), env=env, stdout=subprocess.PIPE)
+        assert ra.proc.stdout.readline().startswith(b"dorl-router ready")
+        rb = kids.spawn("rb", dorl_command("router", "--listen", f"tcp/127.0.0.1:{pb}", "--connect", f"tcp/127.0.0.1:{pa}"),
+                        env=env, stdout=subprocess.PIPE)
+        assert rb.proc.stdout.readline().startswith(b"dorl-router ready")
+        for i in range(4):
+            port = pa if i % 2 else pb
+            kids.spawn(f"agent-{i}", [sys.executable, "-m", "dorl_runtime.agent", "--id", str(i), "--swarm", "two",
+                                      "--connect", f"tcp/127.0.0.1:{port}", "--dataset", str(ds)], env=env)
+        # WHEN runs are triggered through one of the routers
+        res = subprocess.run(dorl_command("swarm", "run", "--connect", f"tcp/127.0.0.1:{pa}", "--swarm", "two",
+                                          "--agents", "4", "--iterations", "5", "--json", "--ready-timeout", "60"),
+                             env=env, capture_output=True, text=True, timeout=100)
+    # THEN the tree spans both sites
+    assert res.returncode == 0, res.stderr[-2000:]
+    run = json.loads(res.stdout)["runs"][0]
+    assert run["completed"] and run["survivors"] == [0, 1, 2, 3] and run["messages"] == 2 * 3 * 5
