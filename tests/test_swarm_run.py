@@ -50,7 +50,7 @@ def swarm(dataset):
         loop.close()
 
 
-def _reference(dataset) -> dict:
+def _reference(dataset, cfg: EposConfig = CFG, extra: tuple[str, ...] = ()) -> dict:
     """`dorl epos run --json` when the EPOS command is there, else the engine it runs."""
     from dorl_runtime.cli.main import build_parser
 
@@ -58,11 +58,11 @@ def _reference(dataset) -> dict:
     if "epos" in choices:
         res = subprocess.run(
             dorl_command("epos", "run", "--dataset", str(dataset), "--json", "--iterations",
-                         str(CFG.iterations), "--seed", str(CFG.seed)),
+                         str(cfg.iterations), "--seed", str(cfg.seed), *extra),
             capture_output=True, text=True, timeout=120, check=True,
         )
         return json.loads(res.stdout)
-    return run_cores(read_dataset(dataset).problem(), CFG).to_json()
+    return run_cores(read_dataset(dataset).problem(), cfg).to_json()
 
 
 def test_swarm_selects_what_epos_run_selects(swarm, dataset):
@@ -76,6 +76,25 @@ def test_swarm_selects_what_epos_run_selects(swarm, dataset):
     assert set(n for n, _ in report.messages_by_iteration.values()) == {2 * (AGENTS - 1)}
     assert report.messages == 2 * (AGENTS - 1) * CFG.iterations
     assert report.wire_bytes["total"] > report.bytes > 0
+
+
+def test_per_agent_weights_and_local_cost_match_epos_run(swarm, dataset):
+    # one β per agent and another local cost: every agent must pick its own weight
+    from dataclasses import replace
+
+    sw, loop = swarm
+    betas = tuple(round(0.1 + 0.1 * i, 2) for i in range(AGENTS))
+    cfg = replace(CFG, beta=betas, alpha=0.1, local_cost="pref")
+    sw.spec.epos = cfg
+    try:
+        report = loop.run_until_complete(sw.run())
+    finally:
+        sw.spec.epos = CFG
+    ref = _reference(dataset, cfg, ("--beta", ",".join(map(str, betas)), "--alpha", "0.1", "--local-cost", "pref"))
+    assert report.completed
+    assert report.selected == [list(s) for s in ref["selected"]]
+    assert report.global_cost == ref["global_cost"]
+    assert report.unfairness == ref["unfairness"] and report.local_cost == ref["local_cost"]
 
 
 def _walk(obj):

@@ -66,13 +66,14 @@ class AgentData:
     dataset_ids: tuple[int, ...]
 
     @classmethod
-    def from_dataset(cls, folder: str | Path, agent: int, max_plans: int | None = None) -> "AgentData":
+    def from_dataset(cls, folder: str | Path, agent: int, max_plans: int | None = None,
+                     target: str | Path | None = None) -> "AgentData":
         folder = Path(folder)
         path = folder / f"agent_{agent}.plans"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: this agent has no plans file in the dataset")
         values, costs = read_plans(path, max_plans)
-        target = find_target(folder)
+        target = Path(target) if target is not None else find_target(folder)
         goal = read_target(target) if target is not None else None
         ids = tuple(sorted(int(p.name[6:-6]) for p in folder.glob("agent_*.plans") if p.name[6:-6].isdigit()))
         return cls(agent, PlanSet.from_dense_auto(values, costs), goal, ids)
@@ -83,10 +84,18 @@ def epos_config_from_map(obj: dict) -> EposConfig:
     for name, typ in _EPOS_FIELDS.items():
         if not isinstance(obj.get(name), typ):
             raise Rejected("bad-body", f"epos.{name} missing or not {typ.__name__}")
+    def weight(name: str):
+        value = obj.get(name, 0.0)
+        if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value):
+            return tuple(float(v) for v in value)
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise Rejected("bad-body", f"epos.{name} must be a number or a list of numbers")
+
     try:
         return EposConfig(
             global_cost=obj["global_cost"], local_cost=obj["local_cost"],
-            alpha=float(obj.get("alpha", 0.0)), beta=float(obj.get("beta", 0.0)),
+            alpha=weight("alpha"), beta=weight("beta"),
             iterations=obj["iterations"], children=obj["children"], seed=obj["seed"],
             timeout=float(obj["timeout"]) if obj.get("timeout") else None,
             converge_after=obj.get("converge_after"),

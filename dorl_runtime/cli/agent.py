@@ -27,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", required=True, metavar="DIR",
                    help="I-EPOS dataset folder; the agent reads only its own plans and the target.")
     p.add_argument("--plans", type=int, default=None, help="Use at most this many plans.")
+    p.add_argument("--target", metavar="FILE", help="Goal file, when the dataset folder has several.")
     p.add_argument("--incarnation", type=int, default=0,
                    help="Incarnation number for the liveliness token (default: from the clock).")
     p.add_argument("--epos-timeout", type=float, default=1.0,
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
             credentials=credentials_from_args(args), tls=tls_from_args(args),
             connect_timeout_ms=args.connect_timeout_ms,
         )
-        data = AgentData.from_dataset(args.dataset, agent, args.plans)
+        data = AgentData.from_dataset(args.dataset, agent, args.plans, args.target)
     except (ValueError, OSError) as err:  # DatasetError is a ValueError
         raise _user_error(str(err)) from None
     opts = AgentOptions(

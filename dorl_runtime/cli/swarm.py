@@ -8,13 +8,21 @@ import signal
 import sys
 
 
+def _weights(text: str) -> float | tuple[float, ...]:
+    try:
+        values = tuple(float(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number or comma-separated numbers") from None
+    return values[0] if len(values) == 1 else values
+
+
 def add_epos_options(p: argparse.ArgumentParser) -> None:
     """The options of `dorl epos run`, with the same names and defaults."""
     g = p.add_argument_group("EPOS (as `dorl epos run`)")
     g.add_argument("--global-cost", default="rmse", help="rmse (default), var, epos-rmse, rss, xcorr or sqr.")
     g.add_argument("--local-cost", default="disc", help="disc (default), index or pref.")
-    g.add_argument("--alpha", type=float, default=0.0, help="Weight of unfairness in [0, 1].")
-    g.add_argument("--beta", type=float, default=0.0, help="Weight of the local cost in [0, 1].")
+    g.add_argument("--alpha", type=_weights, default=0.0, help="Unfairness weight, or one per agent (a,b,...).")
+    g.add_argument("--beta", type=_weights, default=0.0, help="Local-cost weight, or one per agent (b1,b2,...).")
     g.add_argument("--iterations", type=int, default=40, help="EPOS iterations per run (default 40).")
     g.add_argument("--children", type=int, default=2, help="Children per tree node (default 2).")
     g.add_argument("--plans", type=int, default=None, help="Use at most this many plans per agent.")
@@ -31,6 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--dataset", metavar="DIR", help="I-EPOS dataset folder (agent_<i>.plans, *.target).")
     src.add_argument("--scenario", metavar="FILE",
                      help="Scenario configuration: the drones' plans of its first period become the dataset.")
+    up.add_argument("--target", metavar="FILE", help="Goal file, when the dataset folder has several.")
     up.add_argument("--runs", type=int, default=1, help="EPOS runs to trigger (default 1).")
     up.add_argument("--faults", metavar="PLAN", help="Fault plan (TOML) to apply during the runs.")
     up.add_argument("--netns", action="store_true",
@@ -145,6 +154,11 @@ def run_up(args: argparse.Namespace) -> int:
     else:
         dataset = args.dataset
     agents = _agents_of(dataset, args.agents)
+    for name in ("alpha", "beta"):
+        value = getattr(args, name)
+        n_files = len(_agents_of(dataset, None))
+        if isinstance(value, tuple) and len(value) != n_files:
+            raise UserError(f"--{name}: {len(value)} values, but the dataset has {n_files} agents (one each)")
     try:
         epos = EposConfig(
             global_cost=args.global_cost, local_cost=args.local_cost, alpha=args.alpha, beta=args.beta,
@@ -154,7 +168,7 @@ def run_up(args: argparse.Namespace) -> int:
     except (ValueError, FaultPlanError) as err:
         raise UserError(str(err)) from None
     spec = SwarmSpec(
-        dataset=dataset, agents=agents, epos=epos, max_plans=args.plans, faults=plan,
+        dataset=dataset, agents=agents, epos=epos, max_plans=args.plans, faults=plan, target=args.target,
         netns=args.netns, mode="all-to-all" if args.all_to_all else "tree", lease_ms=args.lease_ms,
         epos_timeout_s=args.epos_timeout, run_timeout_s=args.run_timeout, log_dir=args.log_dir,
     )

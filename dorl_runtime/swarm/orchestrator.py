@@ -58,6 +58,7 @@ class SwarmSpec:
     agents: list[int]
     epos: EposConfig
     max_plans: int | None = None
+    target: str | None = None  # the goal file, when the dataset folder has several
     faults: FaultPlan | None = None
     netns: bool = False
     mode: str = "tree"  # or "all-to-all"
@@ -289,6 +290,8 @@ class Swarm:
         ]
         if spec.max_plans is not None:
             argv += ["--plans", str(spec.max_plans)]
+        if spec.target is not None:
+            argv += ["--target", str(spec.target)]
         return argv
 
     def spawn_agent(self, agent: int) -> Child:
@@ -388,8 +391,9 @@ class Swarm:
         epos = spec.epos
         body = {"cmd": "run", "run": run, "mode": spec.mode, "epos": {
             "global_cost": epos.global_cost, "local_cost": epos.local_cost,
-            "alpha": float(epos.alpha) if not isinstance(epos.alpha, tuple) else float(epos.alpha[0]),
-            "beta": float(epos.beta) if not isinstance(epos.beta, tuple) else float(epos.beta[0]),
+            # one weight, or one per agent in dataset order (each agent takes its own)
+            "alpha": list(epos.alpha) if isinstance(epos.alpha, tuple) else float(epos.alpha),
+            "beta": list(epos.beta) if isinstance(epos.beta, tuple) else float(epos.beta),
             "iterations": epos.iterations, "children": epos.children, "seed": epos.seed,
             "timeout": epos.timeout or spec.epos_timeout_s, "converge_after": epos.converge_after,
         }}
@@ -536,7 +540,8 @@ class Swarm:
             from dorl_runtime.epos.dataset import read_dataset
             from dorl_runtime.epos.engine import run_cores
 
-            problem = read_dataset(self.spec.dataset, max_plans=self.spec.max_plans).problem()
+            problem = read_dataset(self.spec.dataset, max_plans=self.spec.max_plans, target=self.spec.target,
+                                   need_target=self.spec.epos.global_cost != "var").problem()
             ref = run_cores(problem, replace(self.spec.epos, timeout=None))
             self._reference_cost = ref.global_cost[-1] if ref.global_cost else None
         return self._reference_cost
