@@ -136,6 +136,7 @@ class SparseRun:
         G = np.zeros(D)
         gd = gq = 0.0
         res = EposResult(engine="fast")
+        history: tuple[list, list, list, list] = ([], [], [], [])  # G, Σ local, Σ local², selections
         last_cost, unchanged = None, 0
         for it in range(self.cfg.iterations):
             fresh = it == 0
@@ -173,9 +174,11 @@ class SparseRun:
                 rev = (~kept).nonzero()[0]
                 if rev.size:
                     held[rev], agg[rev], sel[rev] = held_prev[rev], prev_agg[rev], prev_sel[rev]
-            res.record(model, G, gd, gq, u, sel[self.problem_order].tolist())
+            for store, value in zip(history, (G, gd, gq, sel[self.problem_order].tolist())):
+                store.append(value)
             if final:
                 break
+        res.record_all(model, *history[:3], u, history[3])
         res.wall_s = time.perf_counter() - t0
         return res
 

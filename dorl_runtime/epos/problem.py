@@ -155,6 +155,20 @@ class EposResult:
         self.selected.append(tuple(int(s) for s in selected))
         self.global_response = np.asarray(response, dtype=np.float64).copy()
 
+    def record_all(self, model: GlobalCost, responses: Sequence[np.ndarray], dsums: Sequence[float],
+                   dsqs: Sequence[float], n: int, selected: Sequence[Sequence[int]]) -> None:
+        """`record` for many iterations at once (the cost of each row is the same bits)."""
+        if not responses:
+            return
+        costs = model.direct(np.stack(responses))
+        for cost, dsum, dsq, sel in zip(costs.tolist(), dsums, dsqs, selected):
+            local, unfair = local_cost_sum(dsum, dsq, n)
+            self.global_cost.append(cost)
+            self.local_cost.append(local)
+            self.unfairness.append(unfair)
+            self.selected.append(tuple(sel))
+        self.global_response = np.asarray(responses[-1], dtype=np.float64).copy()
+
     def to_json(self) -> dict:
         return {
             "global_cost": self.global_cost,
