@@ -111,3 +111,21 @@ def test_no_orphans_when_the_orchestrator_stops(tmp_path, sig):
             proc.wait()
         for pid in _processes_mentioning(str(ds)):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_swarm_up_with_a_fault_plan(tmp_path):
+    ds = write_dataset(tmp_path / "ds", agents=5, plans=8, dim=32, seed=1)
+    plan = tmp_path / "plan.toml"
+    plan.write_text('seed = 2\n[[fault]]\naction = "kill"\nat_iteration = 3\nrandom = 1\n')
+    res = subprocess.run(
+        dorl_command("swarm", "up", "--dataset", str(ds), "--iterations", "200", "--faults", str(plan), "--json"),
+        capture_output=True, text=True, timeout=90,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    run = json.loads(res.stdout)["runs"][0]
+    fault = run["faults"][0]
+    assert run["completed"] and len(run["survivors"]) == 4
+    assert fault["applied"] and fault["action"] == "kill" and len(fault["agents"]) == 1
+    assert fault["agents"][0] not in run["survivors"]
+    assert 0 <= fault["detect_s"] <= fault["resume_s"] <= fault["repair_s"] < 10
+    assert run["fault_free_global_cost"] is not None and run["cost_vs_fault_free"] is not None

@@ -460,8 +460,6 @@ class Swarm:
                             rec.detect_s = ev["t"] - rec.applied_t
                             rec.epoch = ev.get("epoch")
                 elif kind == "resume":
-                    if ev.get("redone"):
-                        report.iterations_redone += int(ev["redone"])
                     for rec in records:
                         if rec.epoch is not None and rec.resume_s is None and ev.get("epoch", 0) >= rec.epoch:
                             rec.resume_s = ev["t"] - rec.applied_t
@@ -505,6 +503,8 @@ class Swarm:
             report.unfairness.append(ev["unfairness"])
             report.iteration_t.append(ev["t"])
             report.epochs.append(ev.get("epoch", 0))
+        # An iteration reported twice was redone after a repair (the view resumed before it).
+        report.iterations_redone = len(order) - len({ev["iteration"] for ev in order})
         report.survivors = sorted(root_members or done)
         last: dict[int, int] = {}
         its = sorted({int(k) for d in done.values() for k in d.get("selected", {})})
@@ -561,6 +561,7 @@ class Swarm:
     def _apply_fault(self, rec: FaultRecord, members: list[int], report: RunReport, cut: set) -> None:
         f = rec.fault
         rec.targets = self._targets(f, members)
+        t0 = time.time()  # before acting: a killed agent's socket closes, and is noticed, at once
         try:
             for a in rec.targets:
                 child = self.children.get(f"agent-{a}")
@@ -602,7 +603,7 @@ class Swarm:
             rec.skipped = str(err)
             log.warning("fault not applied", fault=f.describe(), reason=str(err))
             return
-        rec.applied_t = time.time()
+        rec.applied_t = t0
         log.info("fault applied", fault=f.describe(), agents=rec.targets)
 
     def _undo_fault(self, rec: FaultRecord) -> None:
