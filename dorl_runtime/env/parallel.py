@@ -2,7 +2,7 @@
 
 Each step is one period: every drone gives a flying direction (Discrete(9)); the plan selector
 chooses one plan per drone within that direction's group; the plans are flown against the true
-V. Rewards are r_u = Eff + Acc − E_u against the prediction V̂; `infos[agent]` carries every
+V. The selector defaults to EPOS (`dorl_runtime.epos.selector.EposSelector`). Rewards are r_u = Eff + Acc − E_u against the prediction V̂; `infos[agent]` carries every
 metric of the period (against the true V). An episode is `periods` consecutive periods of the
 configured split (train: the first 80 % of the testbed, eval: the last 20 %); it ends by
 truncation after the last period.
@@ -19,7 +19,7 @@ from pettingzoo import ParallelEnv
 
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.grid import N_ACTIONS
-from dorl_runtime.env.selection import PlanSelector, SequentialGreedySelector
+from dorl_runtime.env.selection import PlanSelector
 from dorl_runtime.env.world import PeriodOutcome, World
 
 
@@ -32,7 +32,12 @@ class DroneSensingEnv(ParallelEnv):
         values: np.ndarray,
         selector: PlanSelector | None = None,
     ) -> None:
-        self.world = World(cfg, values, selector or SequentialGreedySelector())
+        if selector is None:
+            # EPOS is the real selector (SPEC §3); imported here because epos builds on env.
+            from dorl_runtime.epos.selector import EposSelector
+
+            selector = EposSelector()
+        self.world = World(cfg, values, selector)
         self.possible_agents = [f"drone_{u}" for u in range(cfg.drones)]
         self.agents: list[str] = []
         self.last_outcome: PeriodOutcome | None = None
