@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     for module in (router_cmd, agent_cmd, swarm_cmd):
         module.register(sub)
+    from dorl_runtime.coordinator import mappo as _mappo  # noqa: F401  (registers the mappo method)
     from dorl_runtime.cli import evaluate as evaluate_cmd, train as train_cmd
     for module in (train_cmd, evaluate_cmd):
         module.register(sub)
