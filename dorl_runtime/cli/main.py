@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     from dorl_runtime.cli import evaluate as evaluate_cmd, train as train_cmd
     for module in (train_cmd, evaluate_cmd):
         module.register(sub)
+    from dorl_runtime.cli import experiment as experiment_cmd
+    experiment_cmd.register(sub)
     return parser
 
 
