@@ -4,7 +4,6 @@ authentication refuses strangers, liveliness history shows who is already there.
 from __future__ import annotations
 
 import subprocess
-import sys
 import threading
 
 import pytest

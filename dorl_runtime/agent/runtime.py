@@ -41,7 +41,7 @@ from dorl_runtime.epos.core import EposAgent
 from dorl_runtime.epos.costs import global_cost, local_cost_sum
 from dorl_runtime.epos.dataset import find_target, read_plans, read_target
 from dorl_runtime.epos.messages import (
-    CancelTimer, Deliver, Down, Finished, GlobalResponse, MembershipChanged, PlanSelected,
+    CancelTimer, Deliver, Finished, GlobalResponse, MembershipChanged, PlanSelected,
     Rejected as CoreRejected, Send, SetTimer, Stalled, Start, TimerFired, Up,
 )
 from dorl_runtime.epos.plans import PlanSet

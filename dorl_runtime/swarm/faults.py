@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import random
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 ACTIONS = ("kill", "freeze", "unfreeze", "partition", "heal", "delay", "loss", "clear", "restart")

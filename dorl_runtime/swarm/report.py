@@ -1,8 +1,86 @@
-"""Readable output of `dorl swarm up` (the `--json` form is `RunReport.to_json`)."""
+"""What one swarm run reports (`RunReport`, `FaultRecord`) and its readable form.
+
+The `--json` output of `dorl swarm up` is `RunReport.to_json()` per run; `render_text` is the
+table a person reads.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import TextIO
+
+from dorl_runtime.swarm.faults import Fault
+
+
+@dataclass
+class FaultRecord:
+    fault: Fault
+    targets: list[int]
+    applied_t: float | None = None
+    undone_t: float | None = None
+    skipped: str | None = None
+    detect_s: float | None = None
+    resume_s: float | None = None
+    repair_s: float | None = None
+    epoch: int | None = None  # the view epoch in which the survivors noticed this fault
+    method: str | None = None  # how a network fault was made: netem, bpf-loss, relay, link-down
+
+    def to_json(self) -> dict:
+        return {
+            "action": self.fault.action, "agents": self.targets, "plan_index": self.fault.index,
+            "at_s": self.fault.at_s, "at_iteration": self.fault.at_iteration,
+            "applied": self.applied_t is not None, "skipped": self.skipped, "method": self.method,
+            "detect_s": self.detect_s, "resume_s": self.resume_s, "repair_s": self.repair_s,
+        }
+
+
+@dataclass
+class RunReport:
+    run: int
+    completed: bool = False
+    global_cost: list[float] = field(default_factory=list)
+    local_cost: list[float] = field(default_factory=list)
+    unfairness: list[float] = field(default_factory=list)
+    iteration_t: list[float] = field(default_factory=list)
+    epochs: list[int] = field(default_factory=list)
+    selected: list[list[int]] = field(default_factory=list)
+    final: dict[int, int] = field(default_factory=dict)
+    survivors: list[int] = field(default_factory=list)
+    messages: int = 0
+    bytes: int = 0
+    messages_by_phase: dict[str, list[int]] = field(default_factory=dict)
+    messages_by_iteration: dict[int, list[int]] = field(default_factory=dict)
+    per_agent: dict[int, dict] = field(default_factory=dict)
+    wire_bytes: dict[str, int] = field(default_factory=dict)
+    wall_s: float = 0.0
+    iterations_redone: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    faults: list[FaultRecord] = field(default_factory=list)
+    fault_free_global_cost: float | None = None  # same dataset and seed, no faults, in-process
+
+    def to_json(self) -> dict:
+        return {
+            "run": self.run, "completed": self.completed, "global_cost": self.global_cost,
+            "local_cost": self.local_cost, "unfairness": self.unfairness,
+            "selected": self.selected, "final": {str(k): v for k, v in sorted(self.final.items())},
+            "survivors": self.survivors, "messages": self.messages, "bytes": self.bytes,
+            "messages_by_phase": self.messages_by_phase,
+            "messages_by_iteration": {str(k): v for k, v in sorted(self.messages_by_iteration.items())},
+            "per_agent": {str(k): v for k, v in sorted(self.per_agent.items())},
+            "wire_bytes": self.wire_bytes, "wall_s": self.wall_s,
+            "iteration_latency_s": _diffs(self.iteration_t),
+            "iterations_redone": self.iterations_redone, "rejected": self.rejected,
+            "faults": [f.to_json() for f in self.faults],
+            "fault_free_global_cost": self.fault_free_global_cost,
+            "cost_vs_fault_free": (self.global_cost[-1] - self.fault_free_global_cost
+                                   if self.global_cost and self.fault_free_global_cost is not None else None),
+        }
+
+
+def _diffs(ts: list[float]) -> list[float]:
+    return [b - a for a, b in zip(ts, ts[1:])]
+
+
 
 
 def render_text(reports, spec, out: TextIO) -> None:
