@@ -1,9 +1,10 @@
-"""`dorl demo`: the main job on the embedded default testbed."""
+"""`dorl demo`: the main job — DO-RL against EPOS, MAPPO and Greedy on the shipped dense testbed."""
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from dorl_runtime.cli.options import add_config_options, config_from_args
 from dorl_runtime.logs import get_logger
@@ -12,28 +13,28 @@ from dorl_runtime.logs import get_logger
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo",
-        help="Run the baselines on the shipped dense testbed and print the metrics table.",
-        description="Loads the shipped dense testbed (no simulation needed), runs each method on "
-        "the evaluation split and prints the SPEC §2 metrics averaged over the periods.",
+        help="DO-RL vs EPOS, MAPPO and Greedy on the shipped dense testbed: table and figures.",
+        description="Loads the shipped dense testbed (no simulation needed), evaluates DO-RL and MAPPO "
+        "from the policies shipped with the package (trained by `dorl train`), EPOS and Greedy on the "
+        "evaluation split, prints the SPEC §2 metrics (mean ± std over seeds) and writes the figures "
+        "(metrics, trajectories of the first periods, battery left per period, energy per charging "
+        "station) to --out. --train trains DO-RL and MAPPO from scratch first (a short budget).",
     )
     p.add_argument("--drones", type=int, default=None, help="Drones U (default 16).")
     p.add_argument("--periods", type=int, default=None, help="Periods T (default 8).")
     p.add_argument("--testbed", default=None, help="dense, sparse or an .npz path (default dense).")
-    p.add_argument("--seed", type=int, default=None, help="Seed (default 0).")
+    p.add_argument("--seed", type=int, default=None, help="First seed (default 0).")
+    p.add_argument("--seeds", type=int, default=3, metavar="K", help="Episodes, seeds S..S+K-1 (default 3).")
+    p.add_argument("--out", default="out/demo", metavar="DIR", help="Figures and CSV (default out/demo).")
+    p.add_argument("--train", action="store_true",
+                   help="Train DO-RL and MAPPO from scratch here instead of using the shipped policies.")
+    p.add_argument("--train-episodes", default="200,16", metavar="N[,M]",
+                   help="With --train: do-rl[,mappo] training episodes (default 200,16).")
+    p.add_argument("--methods", default="do-rl,epos,mappo,greedy", help="Comma-separated methods (default all four).")
+    p.add_argument("--no-figures", action="store_true", help="Skip the figures (CSV and table only).")
     p.add_argument("--json", action="store_true", help="Print one JSON object instead of a table.")
     add_config_options(p)
     p.set_defaults(func=run)
-
-
-def methods_available() -> dict[str, object]:
-    """Method name → selector factory (None for methods that choose whole plans themselves)."""
-    methods: dict[str, object] = {"greedy": None}
-    try:
-        from dorl_runtime.epos.selector import EposSelector
-    except ImportError:
-        return methods
-    methods["epos"] = EposSelector
-    return methods
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,33 +42,83 @@ def run(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from dorl_runtime.cli.main import UserError
-    from dorl_runtime.env.episodes import run_episode
+    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+    from dorl_runtime.coordinator.selectors import SelectorUnavailable
     from dorl_runtime.env.metrics import METRIC_NAMES
     from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
-    from dorl_runtime.env.world import World, WorldError
+    from dorl_runtime.env.world import WorldError
+    from dorl_runtime.experiments import figures
+    from dorl_runtime.experiments.studies import METHODS, Point, Settings, Study, run_study, train_policy, write_csv
 
     cfg = config_from_args(args, drones=args.drones, periods=args.periods, testbed=args.testbed, seed=args.seed)
+    if args.seeds < 1:
+        raise UserError(f"--seeds {args.seeds}: need at least 1 seed")
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise UserError(f"--methods: unknown {', '.join(bad)}; choose from {', '.join(METHODS)}")
+    try:
+        budget = [int(x) for x in args.train_episodes.split(",")]
+    except ValueError:
+        raise UserError(f"--train-episodes {args.train_episodes!r}: need N or N,M (integers)") from None
+    budget_of = {"do-rl": budget[0], "mappo": budget[-1]}
+    out = Path(args.out)
     log = get_logger("demo")
+    label = Path(cfg.testbed).stem
+    study = Study("demo", "testbed", f"dorl demo: {cfg.drones} drones, {cfg.periods} periods, {label} testbed",
+                  lambda quick: [Point(label, label, cfg=cfg)], "")
+    st = Settings(out=out, seeds=args.seeds, methods=methods, first_seed=cfg.seed, train_missing=False)
+    trained: dict[str, Path] = {}
     try:
         tb = load_testbed(cfg.testbed)
-        rows = {}
-        for name, factory in methods_available().items():
-            world = World(cfg, tb.values, factory() if factory else None, random_destinations=name == "epos")
-            method = "greedy" if name == "greedy" else "random-directions"
-            log.info("running", method=name, drones=cfg.drones, periods=cfg.periods, testbed=cfg.testbed)
-            res = run_episode(world, method, seed=cfg.seed)
-            rows[name] = res.mean_metrics()
-    except (TestbedError, WorldError) as err:
+        if args.train:
+            for m in (m for m in methods if m in ("do-rl", "mappo")):
+                run_dir = out / f"train-{m}"
+                if (run_dir / "train.csv").exists():
+                    raise UserError(f"{run_dir} already holds a run; remove it or choose another --out")
+                log.info("training from scratch", method=m, episodes=budget_of[m], out=str(run_dir))
+                info = train_policy(m, cfg, tb.values, run_dir, budget_of[m])
+                log.info("trained", **info)
+                trained[m] = run_dir / "policy.npz"
+        res = run_study(study, st, checkpoints=trained)
+    except (TestbedError, WorldError, PolicyFileError, SelectorUnavailable) as err:
         raise UserError(str(err)) from None
+    rows = {s["method"]: {m: s[f"{m}_mean"] for m in METRIC_NAMES} for s in res.summary}
+    std = {s["method"]: {m: s[f"{m}_std"] for m in METRIC_NAMES} for s in res.summary}
+    policies = {s["method"]: s["policy"] for s in res.summary if s["method"] in ("do-rl", "mappo")}
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "demo.csv", res.rows)
+    write_csv(out / "demo_summary.csv", res.summary)
+    if res.pvalues:
+        write_csv(out / "demo_pvalues.csv", res.pvalues)
+    figs = [] if args.no_figures else figures.study_figures(res, out)
+    for m, path in trained.items():
+        if not args.no_figures:
+            f = figures.training_figure(path.parent, out / f"training-{m}.png")
+            if f:
+                figs.append(f)
     if args.json:
-        print(json.dumps({"testbed": cfg.testbed, "drones": cfg.drones, "periods": cfg.periods,
-                          "seed": cfg.seed, "methods": rows}, indent=2))
+        print(json.dumps({"testbed": cfg.testbed, "drones": cfg.drones, "periods": cfg.periods, "seed": cfg.seed,
+                          "seeds": args.seeds, "methods": rows, "std": std, "policies": policies,
+                          "notes": res.notes, "figures": [str(f) for f in figs]}, indent=2))
         return 0
-    table = Table(title=f"{cfg.testbed} testbed, {cfg.drones} drones, {cfg.periods} periods (eval split), seed {cfg.seed}")
+    table = Table(title=f"{cfg.testbed} testbed, {cfg.drones} drones, {cfg.periods} periods (eval split), "
+                        f"seeds {cfg.seed}..{cfg.seed + args.seeds - 1}: mean ± std")
     table.add_column("method")
     for m in METRIC_NAMES:
         table.add_column(m, justify="right")
     for name, vals in rows.items():
-        table.add_row(name, *(f"{vals[m]:.4f}" for m in METRIC_NAMES))
-    Console().print(table)
+        table.add_row(name, *(f"{vals[m]:.3f}±{std[name][m]:.3f}" for m in METRIC_NAMES))
+    con = Console()
+    con.print(table)
+    pv = {p["baseline"]: p for p in res.pvalues if p["metric"] == "overall"}
+    for b, p in pv.items():
+        con.print(f"DO-RL vs {b}: overall {100 * p['relative']:+.1f} % (Mann-Whitney U p = {p['p_value']:.3g}, "
+                  f"{p['n']} vs {p['n_baseline']} seeds)")
+    for m, pol in policies.items():
+        con.print(f"{m} policy: {pol}")
+    for n in res.notes:
+        con.print(f"note: {n}")
+    if figs:
+        con.print(f"figures in {out}: " + ", ".join(f.name for f in figs))
     return 0

@@ -54,6 +54,7 @@ class Point:
     stations: int = 4
     side: int = 8  # cells per side
     variant: str = "dense"
+    cfg: Any = None  # a ready ScenarioConfig (dorl demo): used as is, the fields above are ignored
 
 
 @dataclass(frozen=True)
@@ -122,6 +123,8 @@ class Settings:
     train_episodes: dict[str, int] = field(default_factory=lambda: {"do-rl": 400, "mappo": 80})
     testbed_periods: int = 100  # periods of a testbed built here (the shipped ones have 100)
     selector: str = "auto"
+    first_seed: int = 0
+    train_missing: bool = True  # train a policy when none fits (else MethodError)
 
 
 # -- testbeds -----------------------------------------------------------------------------------
@@ -160,6 +163,8 @@ def testbed_for(point: Point, st: Settings) -> tuple[str, float]:
 def scenario_for(point: Point, st: Settings):
     from dorl_runtime.config import build_config
 
+    if point.cfg is not None:
+        return point.cfg.model_copy(update={"split": "eval"})
     testbed, cell = testbed_for(point, st)
     return build_config({
         "drones": point.drones, "periods": point.periods, "stations": point.stations, "testbed": testbed,
@@ -196,6 +201,8 @@ def policy_for(method: str, cfg, values, st: Settings, cache: dict) -> tuple[Pat
     key = (method, cfg.grid.rows, cfg.grid.cols, cfg.stations, cfg.testbed)
     if key in cache:
         return cache[key]
+    if not st.train_missing:
+        raise MethodError(why)
     n = st.train_episodes[method]
     run = st.out / "policies" / f"{method}-{cfg.grid.rows}x{cfg.grid.cols}-m{cfg.stations}-{Path(cfg.testbed).stem}"
     if not (run / "policy.npz").exists():
@@ -243,7 +250,8 @@ class StudyResult:
     runs: list[Path]  # training runs made here (for training curves)
 
 
-def run_study(study: Study, st: Settings) -> StudyResult:
+def run_study(study: Study, st: Settings, checkpoints: dict[str, Path] | None = None) -> StudyResult:
+    """Every method at every point of the study; `checkpoints` forces a policy per method."""
     import dorl_runtime.coordinator.mappo  # noqa: F401  (registers mappo)
     from dorl_runtime.coordinator.methods import EvalRequest, evaluate
     from dorl_runtime.env.traffic.testbed import load_testbed
@@ -257,10 +265,18 @@ def run_study(study: Study, st: Settings) -> StudyResult:
         values = load_testbed(cfg.testbed).values
         for method in st.methods:
             ckpt, policy = (None, "-")
-            if method in LEARNED:
-                ckpt, policy = policy_for(method, cfg, values, st, cache)
+            if method in LEARNED and checkpoints and method in checkpoints:
+                ckpt, policy = checkpoints[method], f"trained here ({checkpoints[method].parent})"
+            elif method in LEARNED:
+                from dorl_runtime.coordinator.methods import MethodError
+
+                try:
+                    ckpt, policy = policy_for(method, cfg, values, st, cache)
+                except MethodError as err:
+                    notes.append(f"{point.label}/{method}: skipped, {err}")
+                    continue
             t0 = time.perf_counter()
-            req = EvalRequest(cfg=cfg, values=values, seeds=tuple(range(st.seeds)), checkpoint=ckpt, selector=st.selector)
+            req = EvalRequest(cfg=cfg, values=values, seeds=tuple(range(st.first_seed, st.first_seed + st.seeds)), checkpoint=ckpt, selector=st.selector)
             res = evaluate(method, req)["results"]
             log.info("evaluated", study=study.name, point=point.label, method=method, seeds=st.seeds,
                      seconds=round(time.perf_counter() - t0, 1))
