@@ -279,6 +279,27 @@ def test_survivors_agree_on_a_view_and_finish(dataset, victim):
     assert np.all(np.isfinite(costs))
 
 
+def test_warm_repair_keeps_the_survivors_selections(dataset):
+    cfg = EposConfig(iterations=10, seed=1)
+    bus = _bus(dataset)
+    bus.ctl(_run_body(cfg), 0)  # warm repairs are the default
+    bus.pump(limit=60)
+    bus.dead.add(2)
+    for a in sorted(set(bus.rts) - {2}):
+        bus.rts[a].on_liveliness(bus.keys.alive("2", 1), True)
+    for _ in range(20):
+        bus.pump()
+        bus.fire_timers()
+    done = {r["agent"]: r for r in bus.reports if r["ev"] == "done"}
+    assert set(done) == set(range(9)) - {2}
+    resumes = {r["agent"]: r for r in bus.reports if r["ev"] == "resume"}
+    assert set(resumes) == set(done)
+    # the first iteration of the repaired view re-aggregates; nobody re-selects
+    for a, d in done.items():
+        r = resumes[a]
+        assert d["selected"][str(r["iteration"])] == r["plan"], a
+
+
 def test_minority_does_not_carry_on_alone(dataset):
     cfg = EposConfig(iterations=10, seed=1)
     bus = _bus(dataset, n=5)

@@ -46,7 +46,6 @@ from dorl_runtime.epos.messages import (
 )
 from dorl_runtime.epos.plans import PlanSet
 from dorl_runtime.epos.problem import EposConfig
-from dorl_runtime.epos.rng import agent_rng
 from dorl_runtime.logs import get_logger
 
 CTL_SENDER = "ctl"
@@ -99,6 +98,7 @@ def epos_config_from_map(obj: dict) -> EposConfig:
             iterations=obj["iterations"], children=obj["children"], seed=obj["seed"],
             timeout=float(obj["timeout"]) if obj.get("timeout") else None,
             converge_after=obj.get("converge_after"),
+            arithmetic=obj.get("arithmetic", "auto"),
         )
     except (ValueError, TypeError) as err:
         raise Rejected("bad-body", f"epos options: {err}") from None
@@ -119,6 +119,7 @@ class RunState:
     resumed_epoch: int = 0  # the last epoch the core was moved to
     resume_sent: dict[int, bytes] = field(default_factory=dict)  # epoch → RESUME body (root)
     detect_wall: float | None = None
+    warm: bool = True  # repairs keep the survivors' selections (MembershipChanged.warm)
     redone: int = 0  # iterations some survivor had started and now does again
 
 
@@ -170,7 +171,8 @@ class AgentRuntime:
         changed = (self.membership.delete if deleted else self.membership.put)(str(agent), inc)
         if not changed:
             return
-        self.report({"ev": "view", "members": len(self.membership), "digest": self.membership.digest})
+        self.report({"ev": "view", "members": len(self.membership), "digest": self.membership.digest,
+                     "sparse": self.data.plans.sparse})
         st = self.state
         if st is not None and not st.finished and deleted and agent in st.view.members:
             self._view_lost(st)
@@ -279,18 +281,23 @@ class AgentRuntime:
         if cmd == "stop":
             self.stop_requested = True
         elif cmd == "status":
-            self.report({"ev": "view", "members": len(self.membership), "digest": self.membership.digest})
+            self.report({"ev": "view", "members": len(self.membership), "digest": self.membership.digest,
+                         "sparse": self.data.plans.sparse})
         elif cmd == "run":
             body = unpack_map(env.body, {"cmd": str, "run": int, "epos": dict})
             config = epos_config_from_map(body["epos"])
             if body.get("mode") == "all-to-all":
                 self.start_all_to_all(body["run"], config)
             else:
-                self.start_run(body["run"], config)
+                all_sparse = body["epos"].get("all_sparse")
+                self.start_run(body["run"], config,
+                               all_sparse=all_sparse if isinstance(all_sparse, bool) else None,
+                               warm=body.get("warm", True) is not False)
         else:
             raise Rejected("bad-body", f"unknown command {cmd[:20]!r}")
 
-    def start_run(self, run: int, config: EposConfig) -> None:
+    def start_run(self, run: int, config: EposConfig, *, all_sparse: bool | None = None,
+                  warm: bool = True) -> None:
         last = max(self.state.run if self.state else -1, self.a2a.st.run if self.a2a else -1)
         if run <= last:
             raise Rejected("stale-run", f"run command {run} after {last}")
@@ -302,16 +309,15 @@ class AgentRuntime:
         if self.id not in members:
             members = tuple(sorted(members + (self.id,)))
         view = View(run, 0, members)
-        alpha, beta = config.weights(len(self.data.dataset_ids) or 1)
-        pos = self.data.dataset_ids.index(self.id) if self.id in self.data.dataset_ids else 0
-        core = EposAgent(
-            self.id, self.data.plans, config=config,
-            model=_model(config, self.data), members=members,
-            rng=agent_rng(config.seed, self.id), alpha=float(alpha[pos]), beta=float(beta[pos]),
-            run=run, epoch=0,
+        ids = self.data.dataset_ids if self.id in self.data.dataset_ids else (self.id,)
+        # Built exactly as the in-process engine builds it; `all_sparse` is agreed for the run
+        # (the orchestrator gathers every agent's plan kind) so all agents share one cost model.
+        core = EposAgent.for_agent(
+            self.id, self.data.plans, config=config, goal=self.data.goal, ids=ids, members=members,
+            all_sparse=all_sparse, run=run, epoch=0,
         )
         self.meter.reset()
-        st = RunState(run, config, members, view, core, self.clock())
+        st = RunState(run, config, members, view, core, self.clock(), warm=warm)
         self.state = st
         self.report({"ev": "started", "run": run, "members": len(members), "digest": view.digest})
         self._apply(st, core.handle(Start(self.clock())))
@@ -427,9 +433,9 @@ class AgentRuntime:
         now = self.clock()
         self.report({"ev": "resume", "run": st.run, "epoch": epoch, "iteration": iteration,
                      "members": len(members), "detected": st.detect_wall or now, "t": now,
-                     "redone": st.redone})
+                     "redone": st.redone, "plan": st.core.selected if st.core is not None else -1})
         if st.core is not None:
-            self._apply(st, st.core.handle(MembershipChanged(epoch, members, iteration, now)))
+            self._apply(st, st.core.handle(MembershipChanged(epoch, members, iteration, now, warm=st.warm)))
         self._replay()
 
     # --- effects --------------------------------------------------------------------------------
@@ -528,17 +534,3 @@ def _phase_of_env(env: Envelope) -> str:
         return "up" if isinstance(wire.decode(env.body), Up) else "down"
     except wire.WireError:
         return "other"
-
-
-_MODELS: dict = {}
-
-
-def _model(config: EposConfig, data: AgentData):
-    from dorl_runtime.epos.costs import GlobalCost
-
-    key = (config.global_cost, data.plans.dim)
-    if key not in _MODELS:
-        _MODELS[key] = GlobalCost.build(config.global_cost, data.goal, data.plans.dim)
-    return _MODELS[key]
-
-

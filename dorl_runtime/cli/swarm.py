@@ -46,6 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="Put every agent on its own network namespace (implied by network faults).")
     up.add_argument("--all-to-all", action="store_true",
                     help="Comparison mode: every agent shares its plan with every other, no tree.")
+    up.add_argument("--cold-repair", action="store_true",
+                    help="After a failure survivors re-select from scratch (I-EPOS's reset) instead "
+                    "of keeping the selections made so far.")
     up.add_argument("--lease-ms", type=int, default=1000, help="Zenoh lease on every link (default 1000).")
     up.add_argument("--epos-timeout", type=float, default=1.0,
                     help="Seconds an EPOS wait lasts before a resend (default 1).")
@@ -171,6 +174,7 @@ def run_up(args: argparse.Namespace) -> int:
         dataset=dataset, agents=agents, epos=epos, max_plans=args.plans, faults=plan, target=args.target,
         netns=args.netns, mode="all-to-all" if args.all_to_all else "tree", lease_ms=args.lease_ms,
         epos_timeout_s=args.epos_timeout, run_timeout_s=args.run_timeout, log_dir=args.log_dir,
+        warm_repair=not args.cold_repair,
     )
     # Ctrl-C and SIGTERM both stop the swarm cleanly, even when this process was started
     # with SIGINT ignored (a background job of a non-interactive shell inherits that).

@@ -72,6 +72,7 @@ class SwarmSpec:
     # are started, faults and wire-byte counters are not available.
     connect: str | None = None
     credentials: Credentials | None = None
+    warm_repair: bool = True  # survivors keep their selections across a repair (else re-select)
 
 
 async def _get(q: asyncio.Queue, timeout: float):
@@ -100,6 +101,7 @@ class Swarm:
         self._subs: list = []
         self._queue: asyncio.Queue = asyncio.Queue()
         self.views: dict[int, tuple[int, str]] = {}  # agent → (members, digest) as last reported
+        self.sparse: dict[int, bool] = {}  # agent → whether its plans are sparse (cost model)
         self._listeners: list[asyncio.Queue] = []
         self._pump: asyncio.Task | None = None
         self.run_counter = 0
@@ -278,6 +280,8 @@ class Swarm:
                 continue
             if body["ev"] == "view" and isinstance(body.get("digest"), str):
                 self.views[body["agent"]] = (body.get("members", 0), body["digest"])
+                if isinstance(body.get("sparse"), bool):
+                    self.sparse[body["agent"]] = body["sparse"]
             for q in self._listeners:
                 q.put_nowait(body)
 
@@ -320,13 +324,17 @@ class Swarm:
             meter.start()
         q = self.listen()
         epos = spec.epos
-        body = {"cmd": "run", "run": run, "mode": spec.mode, "epos": {
+        kinds = [self.sparse[a] for a in members if a in self.sparse]
+        body = {"cmd": "run", "run": run, "mode": spec.mode, "warm": spec.warm_repair, "epos": {
             "global_cost": epos.global_cost, "local_cost": epos.local_cost,
             # one weight, or one per agent in dataset order (each agent takes its own)
             "alpha": list(epos.alpha) if isinstance(epos.alpha, tuple) else float(epos.alpha),
             "beta": list(epos.beta) if isinstance(epos.beta, tuple) else float(epos.beta),
             "iterations": epos.iterations, "children": epos.children, "seed": epos.seed,
             "timeout": epos.timeout or spec.epos_timeout_s, "converge_after": epos.converge_after,
+            "arithmetic": epos.arithmetic,
+            # agreed for the run: every agent decides with the same cost model
+            "all_sparse": all(kinds) if len(kinds) == len(members) else None,
         }}
         t0 = time.time()
         loop = asyncio.get_running_loop()
