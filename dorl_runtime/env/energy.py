@@ -11,8 +11,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from scipy.optimize import brentq
-
 from dorl_runtime.config import EnergyConfig
 
 
@@ -44,6 +42,8 @@ def induced_velocity(cfg: EnergyConfig) -> float:
     # constant), so it has exactly one positive root; bracket it and let brentq find it.
     def f(vi: float) -> float:
         return vi * math.sqrt(vc * vc + (vs + vi) ** 2) - k
+
+    from scipy.optimize import brentq  # lazy: keeps scipy out of processes that never solve it
 
     hi = 1.0
     while f(hi) < 0:
