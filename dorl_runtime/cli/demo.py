@@ -80,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
                 info = train_policy(m, cfg, tb.values, run_dir, budget_of[m])
                 log.info("trained", **info)
                 trained[m] = run_dir / "policy.npz"
+        log.info("evaluating", methods=",".join(methods), seeds=args.seeds, drones=cfg.drones, periods=cfg.periods)
         res = run_study(study, st, checkpoints=trained)
     except (TestbedError, WorldError, PolicyFileError, SelectorUnavailable) as err:
         raise UserError(str(err)) from None

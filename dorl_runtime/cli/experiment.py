@@ -33,6 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default 400,80; --quick 16,8).")
     p.add_argument("--testbed-periods", type=int, default=None,
                    help="Periods of testbeds built here for other cell sizes (default 100; --quick 25).")
+    p.add_argument("--policy", action="append", default=[], metavar="METHOD=FILE",
+                   help="Use this policy .npz (or run folder) for do-rl or mappo at every point instead of the "
+                   "shipped one (repeatable).")
     p.add_argument("--runs", default=None, metavar="DIR[,DIR]",
                    help="Also draw the training curves of these `dorl train` run folders.")
     p.add_argument("--selector", default="auto", choices=["auto", "epos", "sequential-greedy", "random"],
@@ -62,16 +65,27 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--train-episodes {args.train_episodes!r}: need N or N,M (integers)") from None
         budget["do-rl"] = parts[0]
         budget["mappo"] = parts[1] if len(parts) > 1 else parts[0]
+    checkpoints: dict[str, Path] = {}
+    for item in args.policy:
+        meth, sep, path = item.partition("=")
+        if not sep or meth not in ("do-rl", "mappo"):
+            raise UserError(f"--policy {item!r}: need do-rl=FILE or mappo=FILE")
+        p = Path(path)
+        p = p / "policy.npz" if p.is_dir() else p
+        if not p.is_file():
+            raise UserError(f"--policy {item!r}: {p} is not a file")
+        checkpoints[meth] = p
     names = list(STUDIES) if args.name == "all" else [args.name]
     out = Path(args.out or f"out/experiments/{args.name}{'-quick' if args.quick else ''}")
     st = Settings(out=out, quick=args.quick, seeds=seeds, methods=methods, train_episodes=budget,
-                  testbed_periods=args.testbed_periods or (25 if args.quick else 100), selector=args.selector)
+                  testbed_periods=args.testbed_periods or (25 if args.quick else 100),
+                  simulate_periods=4 if args.quick else None, selector=args.selector)
     report: dict[str, dict] = {}
     for name in names:
         t0 = time.perf_counter()
         log.info("study", name=name, quick=args.quick, seeds=seeds, methods=",".join(methods), out=str(out))
         try:
-            res = run_study(STUDIES[name], st)
+            res = run_study(STUDIES[name], st, checkpoints=checkpoints)
         except RuntimeError as err:
             raise UserError(f"experiment {name}: {err}") from None
         files = write_study(res, out)

@@ -122,6 +122,7 @@ class Settings:
     methods: tuple[str, ...] = METHODS
     train_episodes: dict[str, int] = field(default_factory=lambda: {"do-rl": 400, "mappo": 80})
     testbed_periods: int = 100  # periods of a testbed built here (the shipped ones have 100)
+    simulate_periods: int | None = None  # simulate only this many, tile the rest (--quick: 4)
     selector: str = "auto"
     first_seed: int = 0
     train_missing: bool = True  # train a policy when none fits (else MethodError)
@@ -147,15 +148,17 @@ def testbed_for(point: Point, st: Settings) -> tuple[str, float]:
     if path.exists():
         return str(path), cell
     d.mkdir(parents=True, exist_ok=True)
-    keep = d / f"city-{point.variant}-p{st.testbed_periods}"
+    sim = min(st.simulate_periods or st.testbed_periods, st.testbed_periods)
+    keep = d / f"city-{point.variant}-p{sim}"
     if not (keep / "city.net.xml").exists():
-        log.info("simulating the grid city", variant=point.variant, periods=st.testbed_periods)
-        _dorl("traffic", "build", "--source", "grid", "--variant", point.variant, "--periods", str(st.testbed_periods),
-              "--keep-dir", str(keep), "--out", str(d / f"{point.variant}-8x8-p{st.testbed_periods}.npz"),
-              "--no-progress")
-    log.info("counting on smaller cells", side=point.side, cell_m=round(cell, 2))
+        log.info("simulating the grid city", variant=point.variant, periods=sim)
+        _dorl("traffic", "build", "--source", "grid", "--variant", point.variant, "--periods", str(sim),
+              "--keep-dir", str(keep), "--out", str(d / f"{point.variant}-8x8-p{sim}.npz"), "--no-progress")
+    log.info("counting on smaller cells", side=point.side, cell_m=round(cell, 2), periods=st.testbed_periods,
+             simulated=sim)
+    tile = ["--max-minutes", str(30 * sim)] if sim < st.testbed_periods else []
     _dorl("traffic", "build", "--net", str(keep / "city.net.xml"), "--routes", str(keep / "city.rou.xml"),
-          "--size", f"{CITY_M:g}", "--cell", f"{cell:.6g}", "--periods", str(st.testbed_periods),
+          "--size", f"{CITY_M:g}", "--cell", f"{cell:.6g}", "--periods", str(st.testbed_periods), *tile,
           "--out", str(path), "--no-progress")
     return str(path), cell
 
@@ -212,6 +215,12 @@ def policy_for(method: str, cfg, values, st: Settings, cache: dict) -> tuple[Pat
     return cache[key]
 
 
+def _episodes_of(path: Path) -> str:
+    from dorl_runtime.coordinator.numpy_policy import NumpyPolicy
+
+    return str(NumpyPolicy.load(path).meta.get("training", {}).get("episodes", "?"))
+
+
 def train_policy(method: str, cfg, values, run: Path, episodes: int, selector: str = "auto") -> dict[str, Any]:
     """Train `method` for `episodes` with the learner's defaults (MAPPO: minibatch 480, as the
     shipped run) and the trainer of `dorl train`; the run folder gets train.csv, policy.npz."""
@@ -266,7 +275,8 @@ def run_study(study: Study, st: Settings, checkpoints: dict[str, Path] | None = 
         for method in st.methods:
             ckpt, policy = (None, "-")
             if method in LEARNED and checkpoints and method in checkpoints:
-                ckpt, policy = checkpoints[method], f"trained here ({checkpoints[method].parent})"
+                ckpt = checkpoints[method]
+                policy = f"given ({ckpt}, {_episodes_of(ckpt)} episodes)"
             elif method in LEARNED:
                 from dorl_runtime.coordinator.methods import MethodError
 
