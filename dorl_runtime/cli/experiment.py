@@ -34,8 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--testbed-periods", type=int, default=None,
                    help="Periods of testbeds built here for other cell sizes (default 100; --quick 25).")
     p.add_argument("--policy", action="append", default=[], metavar="METHOD=FILE",
-                   help="Use this policy .npz (or run folder) for do-rl or mappo at every point instead of the "
-                   "shipped one (repeatable).")
+                   help="Use this policy .npz (or run folder) for do-rl or mappo instead of the shipped one, "
+                   "at every point whose observations it reads (repeatable).")
     p.add_argument("--runs", default=None, metavar="DIR[,DIR]",
                    help="Also draw the training curves of these `dorl train` run folders.")
     p.add_argument("--selector", default="auto", choices=["auto", "epos", "sequential-greedy", "random"],

@@ -142,7 +142,7 @@ def testbed_for(point: Point, st: Settings) -> tuple[str, float]:
     """(testbed name or path, cell side in metres) for the point's map."""
     if point.side == 8:
         return point.variant, CITY_M / 8
-    cell = CITY_M / point.side
+    cell = float(round(CITY_M / point.side))  # whole metres: the window (side·cell ≈ 1600 m) is an exact multiple
     d = st.out / "testbeds"
     path = d / f"{point.variant}-{point.side}x{point.side}-p{st.testbed_periods}.npz"
     if path.exists():
@@ -158,7 +158,7 @@ def testbed_for(point: Point, st: Settings) -> tuple[str, float]:
              simulated=sim)
     tile = ["--max-minutes", str(30 * sim)] if sim < st.testbed_periods else []
     _dorl("traffic", "build", "--net", str(keep / "city.net.xml"), "--routes", str(keep / "city.rou.xml"),
-          "--size", f"{CITY_M:g}", "--cell", f"{cell:.6g}", "--periods", str(st.testbed_periods), *tile,
+          "--size", f"{point.side * cell:g}", "--cell", f"{cell:g}", "--periods", str(st.testbed_periods), *tile,
           "--out", str(path), "--no-progress")
     return str(path), cell
 
@@ -213,6 +213,17 @@ def policy_for(method: str, cfg, values, st: Settings, cache: dict) -> tuple[Pat
         train_policy(method, cfg, values, run, n, st.selector)
     cache[key] = (run / "policy.npz", f"trained here ({n} episodes; {why})")
     return cache[key]
+
+
+def _fits(path: Path, method: str, cfg, values) -> bool:
+    """Whether the policy file reads this scenario's observations (else a fitting one is found)."""
+    from dorl_runtime.coordinator.numpy_policy import NumpyPolicy, PolicyFileError
+
+    try:
+        NumpyPolicy.load(path).check_fits(_obs_dim(method, cfg, values), cfg.drones)
+    except PolicyFileError:
+        return False
+    return True
 
 
 def _episodes_of(path: Path) -> str:
@@ -274,7 +285,7 @@ def run_study(study: Study, st: Settings, checkpoints: dict[str, Path] | None = 
         values = load_testbed(cfg.testbed).values
         for method in st.methods:
             ckpt, policy = (None, "-")
-            if method in LEARNED and checkpoints and method in checkpoints:
+            if method in LEARNED and checkpoints and method in checkpoints and _fits(checkpoints[method], method, cfg, values):
                 ckpt = checkpoints[method]
                 policy = f"given ({ckpt}, {_episodes_of(ckpt)} episodes)"
             elif method in LEARNED:
@@ -358,15 +369,16 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 
 def markdown_table(res: StudyResult, metrics: tuple[str, ...] = ("overall", "efficiency", "accuracy", "energy",
                                                                    "mismatch", "coverage", "battery_left")) -> str:
-    """The summary as a markdown table (mean ± std), with DO-RL's relative gain in `overall`
-    over each baseline and its Mann-Whitney p-value."""
-    lines = [f"| {res.study.parameter} | method | " + " | ".join(metrics) + " | Δ overall vs DO-RL | p (overall) |",
+    """The summary as a markdown table (mean ± std), with DO-RL's lead in `overall` over each
+    baseline — absolute, and relative to |baseline| (which overstates it when the baseline is
+    near 0 or negative: `overall` = Eff + Acc − E can be) — and its Mann-Whitney p-value."""
+    lines = [f"| {res.study.parameter} | method | " + " | ".join(metrics) + " | DO-RL − method, overall (relative) | p (overall) |",
              "|---|---|" + "---|" * (len(metrics) + 2)]
     pv = {(p["x"], p["baseline"], p["metric"]): p for p in res.pvalues}
     for s in res.summary:
         cells = [f"{s[f'{m}_mean']:.4f} ± {s[f'{m}_std']:.4f}" for m in metrics]
         p = pv.get((s["x"], s["method"], "overall"))
-        gain = f"DO-RL {100 * p['relative']:+.1f} %" if p else "—"
+        gain = f"{p['mean'] - p['baseline_mean']:+.4f} ({100 * p['relative']:+.1f} %)" if p else "—"
         pval = f"{p['p_value']:.3g}" if p else "—"
         lines.append(f"| {s['x']} | {s['method']} | " + " | ".join(cells) + f" | {gain} | {pval} |")
     return "\n".join(lines)
