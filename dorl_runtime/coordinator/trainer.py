@@ -98,24 +98,26 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return state
 
 
-def convergence_episode(episodes: np.ndarray, rewards: np.ndarray, window: int = 250, tol: float = 0.05) -> int | None:
-    """The first episode from which the smoothed reward stays within tol·(rise) of its final level.
+def convergence_episode(episodes, rewards, window: int = 250, tol: float = 0.05) -> int | None:
+    """The first episode at which the smoothed reward comes within tol·rise of its final level.
 
-    Smoothed = mean over the last `window` episodes; the final level is the smoothed value at the
-    end and the rise is final − initial smoothed value. None when the curve never rose.
+    Smoothed = mean over the last `window` episodes; final level = the smoothed curve's mean over
+    the last 20 % of the run (one end point would be as noisy as the rewards); rise = final − the
+    smoothed value after the first window. None when the curve never rose. A first crossing, not
+    "stays within": the rewards of one update vary with the episodes' start periods far more than
+    the policy changes once it has converged.
     """
     episodes, rewards = np.asarray(episodes), np.asarray(rewards, dtype=np.float64)
-    if len(rewards) < 2:
+    if len(rewards) < 5:
         return None
     k = max(1, int(np.searchsorted(episodes, episodes[0] + window)))
     smooth = np.array([rewards[max(0, i - k + 1) : i + 1].mean() for i in range(len(rewards))])
-    final, first = smooth[-1], smooth[min(k, len(smooth) - 1)]
+    first = smooth[min(k, len(smooth) - 1)]
+    final = smooth[int(0.8 * len(smooth)) :].mean()
     rise = final - first
     if rise <= 0:
         return None
-    below = np.flatnonzero(smooth < final - tol * rise)
-    i = 0 if below.size == 0 else int(below[-1]) + 1
-    return int(episodes[min(i, len(episodes) - 1)])
+    return int(episodes[int(np.flatnonzero(smooth >= final - tol * rise)[0])])
 
 
 class Trainer:
@@ -242,7 +244,7 @@ class Trainer:
             w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
             if new:
                 w.writeheader()
-            w.writerow({k: ("" if row.get(k) is None else repr(row[k]) if isinstance(row.get(k), float) else row[k])
+            w.writerow({k: ("" if row.get(k) is None else repr(float(row[k])) if isinstance(row.get(k), float) else row[k])
                         for k in cols})
 
     def _tb_writer(self):
