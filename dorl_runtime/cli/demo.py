@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="Train DO-RL and MAPPO from scratch here instead of using the shipped policies.")
     p.add_argument("--train-episodes", default="200,16", metavar="N[,M]",
                    help="With --train: do-rl[,mappo] training episodes (default 200,16).")
+    p.add_argument("--policy", action="append", default=[], metavar="METHOD=FILE",
+                   help="Use this policy .npz (or `dorl train` run folder) for do-rl or mappo instead of the "
+                   "shipped one (repeatable).")
     p.add_argument("--methods", default="do-rl,epos,mappo,greedy", help="Comma-separated methods (default all four).")
     p.add_argument("--no-figures", action="store_true", help="Skip the figures (CSV and table only).")
     p.add_argument("--json", action="store_true", help="Print one JSON object instead of a table.")
@@ -69,6 +72,14 @@ def run(args: argparse.Namespace) -> int:
                   lambda quick: [Point(label, label, cfg=cfg)], "")
     st = Settings(out=out, seeds=args.seeds, methods=methods, first_seed=cfg.seed, train_missing=False)
     trained: dict[str, Path] = {}
+    for item in args.policy:
+        meth, sep, path = item.partition("=")
+        if not sep or meth not in ("do-rl", "mappo"):
+            raise UserError(f"--policy {item!r}: need do-rl=FILE or mappo=FILE")
+        f = Path(path) / "policy.npz" if Path(path).is_dir() else Path(path)
+        if not f.is_file():
+            raise UserError(f"--policy {item!r}: {f} is not a file")
+        trained[meth] = f
     try:
         tb = load_testbed(cfg.testbed)
         if args.train:
@@ -94,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         write_csv(out / "demo_pvalues.csv", res.pvalues)
     figs = [] if args.no_figures else figures.study_figures(res, out)
     for m, path in trained.items():
-        if not args.no_figures:
+        if args.train and not args.no_figures:
             f = figures.training_figure(path.parent, out / f"training-{m}.png")
             if f:
                 figs.append(f)
@@ -111,11 +122,14 @@ def run(args: argparse.Namespace) -> int:
     for name, vals in rows.items():
         table.add_row(name, *(f"{vals[m]:.3f}±{std[name][m]:.3f}" for m in METRIC_NAMES))
     con = Console()
+    if not con.is_terminal:  # piped: wide enough for mean ± std in every column
+        con = Console(width=170)
     con.print(table)
     pv = {p["baseline"]: p for p in res.pvalues if p["metric"] == "overall"}
     for b, p in pv.items():
-        con.print(f"DO-RL vs {b}: overall {100 * p['relative']:+.1f} % (Mann-Whitney U p = {p['p_value']:.3g}, "
-                  f"{p['n']} vs {p['n_baseline']} seeds)")
+        rel = f" ({100 * p['relative']:+.1f} %)" if p["baseline_mean"] >= 0.1 else ""  # % of ~0 means nothing
+        con.print(f"DO-RL − {b}: overall {p['mean'] - p['baseline_mean']:+.4f}{rel}; Mann-Whitney U p = "
+                  f"{p['p_value']:.3g}, paired Wilcoxon p = {p['p_wilcoxon_paired']:.3g} ({p['n']} seeds)")
     for m, pol in policies.items():
         con.print(f"{m} policy: {pol}")
     for n in res.notes:

@@ -328,8 +328,10 @@ def summarise_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def pvalues(rows: list[dict[str, Any]], reference: str = "do-rl") -> list[dict[str, Any]]:
-    """Two-sided Mann-Whitney U between the reference's per-seed values and each other method's."""
-    from scipy.stats import mannwhitneyu
+    """Two-sided Mann-Whitney U between the reference's per-seed values and each other method's
+    (`p_value`, what the paper reports), and — since seed k is the same episode start for every
+    method — the paired two-sided Wilcoxon signed-rank test (`p_wilcoxon_paired`)."""
+    from scipy.stats import mannwhitneyu, wilcoxon
 
     out = []
     xs = list(dict.fromkeys(r["x"] for r in rows))
@@ -350,10 +352,17 @@ def pvalues(rows: list[dict[str, Any]], reference: str = "do-rl") -> list[dict[s
                     p = 1.0  # all values equal: no evidence of a difference
                 else:
                     p = float(mannwhitneyu(a, b, alternative="two-sided").pvalue)
+                # the same seed is the same episode start for every method: a paired test too
+                sa = [r["seed"] for r in rows if r["x"] == x and r["method"] == reference]
+                sb = [r["seed"] for r in rows if r["x"] == x and r["method"] == other]
+                pw = float("nan")
+                if sa == sb and len(a) > 1:
+                    d = np.asarray(a) - np.asarray(b)
+                    pw = 1.0 if not np.any(d) else float(wilcoxon(a, b).pvalue)
                 ma, mb = float(np.mean(a)), float(np.mean(b))
                 rel = (ma - mb) / abs(mb) if mb != 0 else float("nan")
                 out.append({"x": x, "method": reference, "baseline": other, "metric": m, "mean": ma,
-                            "baseline_mean": mb, "relative": rel, "p_value": p, "n": len(a), "n_baseline": len(b)})
+                            "baseline_mean": mb, "relative": rel, "p_value": p, "p_wilcoxon_paired": pw, "n": len(a), "n_baseline": len(b)})
     return out
 
 
@@ -372,14 +381,14 @@ def markdown_table(res: StudyResult, metrics: tuple[str, ...] = ("overall", "eff
     """The summary as a markdown table (mean ± std), with DO-RL's lead in `overall` over each
     baseline — absolute, and relative to |baseline| (which overstates it when the baseline is
     near 0 or negative: `overall` = Eff + Acc − E can be) — and its Mann-Whitney p-value."""
-    lines = [f"| {res.study.parameter} | method | " + " | ".join(metrics) + " | DO-RL − method, overall (relative) | p (overall) |",
-             "|---|---|" + "---|" * (len(metrics) + 2)]
+    lines = [f"| {res.study.parameter} | method | " + " | ".join(metrics) + " | DO-RL − method, overall (relative) | p Mann-Whitney | p Wilcoxon paired |",
+             "|---|---|" + "---|" * (len(metrics) + 3)]
     pv = {(p["x"], p["baseline"], p["metric"]): p for p in res.pvalues}
     for s in res.summary:
         cells = [f"{s[f'{m}_mean']:.4f} ± {s[f'{m}_std']:.4f}" for m in metrics]
         p = pv.get((s["x"], s["method"], "overall"))
         gain = f"{p['mean'] - p['baseline_mean']:+.4f} ({100 * p['relative']:+.1f} %)" if p else "—"
-        pval = f"{p['p_value']:.3g}" if p else "—"
+        pval = f"{p['p_value']:.3g} | {p['p_wilcoxon_paired']:.3g}" if p else "— | —"
         lines.append(f"| {s['x']} | {s['method']} | " + " | ".join(cells) + f" | {gain} | {pval} |")
     return "\n".join(lines)
 
