@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import tempfile
 import time
 
@@ -27,16 +28,26 @@ from dorl_runtime.env.traffic.testbed import load_testbed
 TARGET_EPISODES, TARGET_S = 5000, 600.0
 
 
+def children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def run(cfg: ScenarioConfig, learner: LearnerConfig, values, selector: str) -> tuple[float, dict, dict]:
+    """Train; (wall s, trainer timings, env timings + CPU seconds of this process and of the
+    workers). CPU time is what a shared, overloaded machine cannot inflate much."""
     with tempfile.TemporaryDirectory() as out:
         trainer = build_do_rl_trainer(cfg, learner, values, out, selector=selector, tensorboard=False)
+        c0, k0 = time.process_time(), children_cpu()
         try:
             t = time.perf_counter()
             trainer.train()
             wall = time.perf_counter() - t
             env_t = trainer.env.timings()
         finally:
-            trainer.close()
+            trainer.close()  # joins the workers, so their CPU time is counted below
+        env_t["main_cpu"] = time.process_time() - c0
+        env_t["workers_cpu"] = children_cpu() - k0
     return wall, dict(trainer.timings), env_t
 
 
@@ -88,6 +99,12 @@ def main() -> None:
           f"update {t.get('update_s', 0):.1f} s, evaluation {t.get('eval_s', 0):.1f} s")
     verdict = "meets" if est <= TARGET_S else "misses"
     print(f"  → {TARGET_EPISODES} episodes ≈ {est:.0f} s ({est / 60:.1f} min): {verdict} the {TARGET_S / 60:.0f}-minute target")
+    main_cpu, work_cpu = env_t["main_cpu"], env_t["workers_cpu"]
+    # on an idle machine with W ≥ 2 cores the run cannot be faster than its CPU time spread
+    # over 2 cores, nor than the trainer's own (serial) CPU time
+    idle = max((main_cpu + work_cpu) / 2, main_cpu)
+    print(f"  CPU: trainer {main_cpu:.1f} s, workers {work_cpu:.1f} s → on an idle 2-core machine ≥ "
+          f"{idle:.0f} s for {n} episodes, ≥ {idle * TARGET_EPISODES / n / 60:.1f} min for {TARGET_EPISODES}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -55,9 +55,12 @@ class PPOLearner:
         """(advantages, returns) of a rollout; every episode ends inside it (fixed horizon), so
         nothing is bootstrapped past its last step."""
         values = self.norm.denormalize(ro.values.astype(np.float64))
-        dones = np.broadcast_to(ro.dones[..., None], ro.rewards.shape)
-        last = np.zeros(ro.rewards.shape[1:])
-        return gae(ro.rewards, values, dones, last, self.cfg.gamma, self.cfg.gae_lambda)
+        rewards = ro.rewards
+        if self.cfg.reward_mode == "team":
+            rewards = np.broadcast_to(rewards.mean(-1, keepdims=True), rewards.shape)
+        dones = np.broadcast_to(ro.dones[..., None], rewards.shape)
+        last = np.zeros(rewards.shape[1:])
+        return gae(rewards, values, dones, last, self.cfg.gamma, self.cfg.gae_lambda)
 
     def update(self, ro: Rollout, rng: np.random.Generator) -> dict[str, float]:
         cfg = self.cfg

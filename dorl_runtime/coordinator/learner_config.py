@@ -80,6 +80,12 @@ class LearnerConfig(BaseModel):
     )
     value_norm_beta: float = Field(0.99999, gt=0, lt=1, description="ValueNorm running-average weight β (MAPPO: 0.99999).")
     normalize_advantages: bool = Field(True, description="Standardise advantages over each rollout (MAPPO: on).")
+    reward_mode: Literal["individual", "team"] = Field(
+        "individual",
+        description="'individual': drone u learns from its own r_u = Eff + Acc − E_u (§5.1, SPEC §4); "
+        "'team': every drone learns from the mean over drones, Eff + Acc − mean_u E_u, the objective "
+        "of Eq. 7 (where a drone's own energy weighs 1/U, not 1).",
+    )
 
     # -- networks -------------------------------------------------------------------------
     hidden: int = Field(64, ge=1, le=4096, description="GRU units per layer W (§6.1: 64).")

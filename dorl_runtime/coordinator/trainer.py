@@ -161,7 +161,9 @@ class Trainer:
         state = load_checkpoint(out)
         saved = state["learner_config"]
         now = cfg.model_dump()
-        diff = sorted(k for k in now if k not in RESUMABLE_CHANGES and saved.get(k) != now[k])
+        # a field the checkpoint predates counts as its default, so new options keep old runs resumable
+        saved = {k: saved.get(k, LearnerConfig.model_fields[k].default) for k in now}
+        diff = sorted(k for k in now if k not in RESUMABLE_CHANGES and saved[k] != now[k])
         if diff:
             listed = ", ".join(f"{k}: checkpoint {saved.get(k)!r}, now {now[k]!r}" for k in diff)
             raise CheckpointError(f"{out / CHECKPOINT_FILE}: the run was trained with other settings ({listed}); "
