@@ -52,3 +52,9 @@ def test_demo_refuses_a_missing_testbed(tmp_path):
     proc = dorl("demo", "--testbed", str(tmp_path / "nope.npz"), check=False)
     assert proc.returncode == 2
     assert "nope.npz" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_grid_build_refuses_a_geometry_it_cannot_honour():
+    proc = dorl("traffic", "build", "--source", "grid", "--cell", "160", "--periods", "1", check=False)
+    assert proc.returncode == 2
+    assert "--cell" in proc.stderr and "--keep-dir" in proc.stderr and "Traceback" not in proc.stderr

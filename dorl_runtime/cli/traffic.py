@@ -24,8 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--routes", help="Route files, comma separated (with --net).")
     b.add_argument("--additional", help="Additional files, comma separated (with --net).")
     b.add_argument("--origin", help="South-west corner x,y of the window in network metres (default: centred).")
-    b.add_argument("--size", default="1600", help="Window side in metres, or W,H (default 1600).")
-    b.add_argument("--cell", type=float, default=200.0, help="Cell side in metres (default 200).")
+    b.add_argument("--size", default=None,
+                   help="Window side in metres, or W,H (default 1600; user scenarios only).")
+    b.add_argument("--cell", type=float, default=None,
+                   help="Cell side in metres (default 200; user scenarios only).")
     b.add_argument("--warmup", type=float, default=None,
                    help="Warm-up minutes dropped before period 0 (default 15 for grid, 10 otherwise).")
     b.add_argument("--periods", type=int, default=100, help="Periods of 30 minutes (default 100 = 50 hours).")
@@ -68,7 +70,7 @@ def _scenario_command(args: argparse.Namespace) -> str:
     cmd = ["dorl", "traffic", "build"]
     for flag, value in (("--source", args.source), ("--net", args.net), ("--routes", args.routes),
                         ("--additional", args.additional), ("--origin", args.origin), ("--size", args.size),
-                        ("--cell", f"{args.cell:g}"), ("--warmup", None if args.warmup is None else f"{args.warmup:g}"),
+                        ("--cell", None if args.cell is None else f"{args.cell:g}"), ("--warmup", None if args.warmup is None else f"{args.warmup:g}"),
                         ("--periods", str(args.periods)),
                         ("--max-minutes", None if args.max_minutes is None else str(args.max_minutes)),
                         ("--seed", None if args.seed is None else str(args.seed)), ("--clock", args.clock),
@@ -90,6 +92,14 @@ def run_build(args: argparse.Namespace) -> int:
         if source == "grid":
             if args.net or args.routes or args.additional or args.origin:
                 raise UserError("--net/--routes/--additional/--origin are for a user's scenario, not --source grid")
+            if args.size is not None or args.cell is not None:
+                # The embedded city's window is fixed (8×8 cells of 200 m); silently ignoring a
+                # different geometry would hand back a testbed of the wrong shape.
+                raise UserError(
+                    "--size/--cell do not apply to --source grid (its window is 1600 m in 8×8 cells of 200 m); "
+                    "to count the city with other cells, build it with --keep-dir DIR, then run "
+                    "dorl traffic build --net DIR/<net> --routes DIR/<routes> --cell C"
+                )
             variant = args.variant or "dense"
             tb = build_grid(variant, periods=args.periods, seed=1 if args.seed is None else args.seed,
                             start_hour=args.start_hour,
@@ -99,11 +109,11 @@ def run_build(args: argparse.Namespace) -> int:
         else:
             if args.variant:
                 raise UserError("--variant is for --source grid only")
-            size = _floats(args.size, (1, 2), "--size")
+            size = _floats(args.size or "1600", (1, 2), "--size")
             origin = _floats(args.origin, (2,), "--origin") if args.origin else None
             tb = build_scenario(
                 source, net=args.net, routes=_files(args.routes), additional=_files(args.additional),
-                origin=origin, size=(size[0], size[-1]), cell=args.cell,
+                origin=origin, size=(size[0], size[-1]), cell=200.0 if args.cell is None else args.cell,
                 warmup_min=10.0 if args.warmup is None else args.warmup, periods=args.periods,
                 max_minutes=args.max_minutes, seed=args.seed, clock=args.clock, step_length=args.step_length,
                 progress=not args.no_progress, command=_scenario_command(args),
