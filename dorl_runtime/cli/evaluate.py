@@ -16,12 +16,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     listed = "; ".join(f"{m.name}: {m.description}" for m in EVAL_METHODS.values())
     p = sub.add_parser(
         "evaluate",
-        help="Evaluate a method (do-rl, epos, greedy) on the evaluation split over several seeds.",
-        description="Runs one episode per seed 0..K-1 on the evaluation split (the last 20%% of the "
+        help=f"Evaluate a method ({', '.join(EVAL_METHODS)}) on the evaluation split over several seeds.",
+        description="Runs one episode per seed 0..K-1 on the evaluation split (the last 20% of the "
         f"testbed's periods) and prints every metric's mean and std over seeds. Methods: {listed}. "
-        "Without --checkpoint, do-rl uses the policy shipped with the package.",
+        "Without --checkpoint, a learning method uses the policy shipped with the package.",
     )
-    p.add_argument("--method", required=True, help="do-rl, epos or greedy.")
+    p.add_argument("--method", required=True, help=f"One of {', '.join(EVAL_METHODS)}.")
     p.add_argument("--checkpoint", default=None, metavar="F", help="A policy .npz, or a `dorl train` run folder.")
     p.add_argument("--testbed", default=None, help="dense, sparse or an .npz path (default dense).")
     p.add_argument("--drones", type=int, default=None, help="Drones U (default 16).")

@@ -16,16 +16,18 @@ from dorl_runtime.logs import get_logger
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from dorl_runtime.coordinator.methods import TRAIN_METHODS
+
     p = sub.add_parser(
         "train",
         help="Train DO-RL's direction policy with multi-agent PPO (CTDE).",
-        description="Trains on the training split of the testbed (first 80%% of periods), "
+        description="Trains on the training split of the testbed (first 80% of periods), "
         "evaluates on the evaluation split every learner.eval_interval episodes, and writes "
         "train.csv, eval.csv, TensorBoard events, checkpoint.pt (resumable) and policy.npz "
         "(what a drone runs) to --out. The configuration file holds scenario fields at the top "
         "level and PPO fields in a [learner] table (`dorl train --show-learner` lists them).",
     )
-    p.add_argument("--method", default="do-rl", help="Method to train (do-rl).")
+    p.add_argument("--method", default="do-rl", help=f"Method to train: {', '.join(TRAIN_METHODS)} (default do-rl).")
     p.add_argument("--config", metavar="FILE", help="TOML or YAML: scenario fields, plus a [learner] table.")
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
