@@ -126,3 +126,25 @@ def test_resume_refuses_other_settings_or_another_scenario(uninterrupted, tmp_pa
         train(copy, LEARN.model_copy(update={"episodes": 10}), resume=True, scen=SCEN.model_copy(update={"seed": 5}))
     with pytest.raises(CheckpointError, match="already at episode 8"):
         train(copy, LEARN.model_copy(update={"episodes": 6}), resume=True)
+
+
+def test_a_write_that_fails_midway_leaves_the_previous_checkpoint(uninterrupted, tmp_path, monkeypatch):
+    out, _, _ = uninterrupted
+    copy = tmp_path / "run"
+    copy.mkdir()
+    (copy / "checkpoint.pt").write_bytes((out / "checkpoint.pt").read_bytes())
+    trainer = build_do_rl_trainer(SCEN, LEARN.model_copy(update={"episodes": 10}), V, copy,
+                                  selector="sequential-greedy", resume=True, tensorboard=False)
+    try:
+        def half_then_fail(obj, f):
+            f.write(b"half a checkpoint")
+            raise OSError("disk full")
+
+        monkeypatch.setattr(torch, "save", half_then_fail)
+        trainer.episode = 99
+        with pytest.raises(OSError, match="disk full"):
+            trainer.save_checkpoint()
+    finally:
+        trainer.close()
+    assert load_checkpoint(copy)["episode"] == 8
+    assert not list(copy.glob("*.tmp"))
