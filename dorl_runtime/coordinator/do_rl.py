@@ -70,10 +70,13 @@ class PolicyEvaluator:
         self.env.close()
 
 
-def policy_meta(cfg: ScenarioConfig) -> dict[str, Any]:
+def policy_meta(
+    cfg: ScenarioConfig, method: str = "do-rl", observation: tuple = OBSERVATION_LAYOUT
+) -> dict[str, Any]:
+    """What a policy file records about the scenario it was trained for (checked on load)."""
     return {
-        "method": "do-rl",
-        "observation": OBSERVATION_LAYOUT,
+        "method": method,
+        "observation": observation,
         "scenario": {
             "grid": f"{cfg.grid.rows}x{cfg.grid.cols}",
             "stations": cfg.stations,

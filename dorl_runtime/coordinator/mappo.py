@@ -187,18 +187,9 @@ class MappoEvaluator:
 
 
 def policy_meta(cfg: ScenarioConfig) -> dict[str, Any]:
-    return {
-        "method": "mappo",
-        "observation": OBSERVATION_LAYOUT,
-        "scenario": {
-            "grid": f"{cfg.grid.rows}x{cfg.grid.cols}",
-            "stations": cfg.stations,
-            "drones": cfg.drones,
-            "periods": cfg.periods,
-            "timeslots": cfg.timeslots,
-            "testbed": cfg.testbed,
-        },
-    }
+    from dorl_runtime.coordinator.do_rl import policy_meta as scenario_meta
+
+    return scenario_meta(cfg, method="mappo", observation=OBSERVATION_LAYOUT)
 
 
 def build_mappo_trainer(

@@ -13,8 +13,6 @@ network, the observation it expects and how it was trained. It is written atomic
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -22,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from dorl_runtime.atomic import atomic_write
 
 POLICY_FORMAT = "dorl-policy"
 POLICY_VERSION = 1
@@ -212,17 +212,9 @@ def save_policy_arrays(path: str | Path, arrays: Mapping[str, np.ndarray], meta:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     meta = {"format": POLICY_FORMAT, "version": POLICY_VERSION, **meta}
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()}, **{META_KEY: np.array(json.dumps(meta))})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    return atomic_write(
+        p, lambda f: np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()}, **{META_KEY: np.array(json.dumps(meta))})
+    )
 
 
 class PolicyRunner:

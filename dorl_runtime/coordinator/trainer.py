@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import pickle
-import tempfile
 import time
 import zipfile
 from collections.abc import Callable
@@ -31,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dorl_runtime.atomic import atomic_write
 from dorl_runtime.coordinator.learner import PPOLearner
 from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.coordinator.numpy_policy import NumpyPolicy
@@ -61,20 +60,6 @@ Evaluator = Callable[[NumpyPolicy], dict[str, dict[str, float]]]
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, damaged or belongs to a different run; the message says which."""
-
-
-def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -231,7 +216,7 @@ class Trainer:
             "env": self.env.describe(),
             "learner": self.learner.state_dict(),
         }
-        _atomic_write(self.out / CHECKPOINT_FILE, lambda f: torch.save(state, f))
+        atomic_write(self.out / CHECKPOINT_FILE, lambda f: torch.save(state, f))
         self.policy().save(self.out / POLICY_FILE)
         self.timings["checkpoint_s"] = self.timings.get("checkpoint_s", 0.0) + time.perf_counter() - t0
 
