@@ -62,10 +62,15 @@ def metrics_figure(res: "StudyResult", path: Path) -> Path:
     return path
 
 
+def _first_point(res: "StudyResult") -> tuple[object, list[str]]:
+    """The study's first value of its parameter, and the methods run there (figures show it)."""
+    first = res.summary[0]["x"] if res.summary else None
+    return first, [m for (x, m) in res.episodes if x == first]
+
+
 def trajectories_figure(res: "StudyResult", path: Path, periods: int = 2) -> Path | None:
     plt = _plt()
-    first = res.summary[0]["x"] if res.summary else None
-    methods = [m for (x, m) in res.episodes if x == first]
+    first, methods = _first_point(res)
     if not methods:
         return None
     row0 = next(r for r in res.rows if r["x"] == first)
@@ -97,8 +102,7 @@ def trajectories_figure(res: "StudyResult", path: Path, periods: int = 2) -> Pat
 
 def battery_figure(res: "StudyResult", path: Path) -> Path | None:
     plt = _plt()
-    first = res.summary[0]["x"] if res.summary else None
-    methods = [m for (x, m) in res.episodes if x == first]
+    first, methods = _first_point(res)
     if not methods:
         return None
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -122,8 +126,7 @@ def battery_figure(res: "StudyResult", path: Path) -> Path | None:
 
 def stations_figure(res: "StudyResult", path: Path) -> Path | None:
     plt = _plt()
-    first = res.summary[0]["x"] if res.summary else None
-    methods = [m for (x, m) in res.episodes if x == first]
+    first, methods = _first_point(res)
     if not methods:
         return None
     fig, ax = plt.subplots(figsize=(6, 4))
