@@ -1,19 +1,9 @@
 """Smoke tests: each CLI entry point in a real subprocess, tiny sizes."""
 
 import json
-import subprocess
-import sys
 
 import pytest
-
-
-def dorl(*args, check=True):
-    proc = subprocess.run(
-        [sys.executable, "-m", "dorl_runtime", *args], capture_output=True, text=True, timeout=240
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"dorl {' '.join(args)} exited {proc.returncode}:\n{proc.stderr}")
-    return proc
+from cli_helpers import dorl
 
 
 def test_help_lists_commands():

@@ -3,8 +3,6 @@ p-values against scipy."""
 
 import csv
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,13 +11,11 @@ from scipy.stats import mannwhitneyu
 from dorl_runtime.experiments.studies import STUDIES, pvalues, summarise_rows
 from dorl_runtime.env.metrics import METRIC_NAMES
 from dorl_runtime.env.traffic.testbed import load_testbed
+from cli_helpers import dorl as _dorl
 
 
 def dorl(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "dorl_runtime", *args], capture_output=True, text=True, timeout=400)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"dorl {' '.join(args)} exited {proc.returncode}:\n{proc.stderr}")
-    return proc
+    return _dorl(*args, check=check, timeout=400)
 
 
 def test_every_study_of_the_issue_is_there():

@@ -7,17 +7,11 @@ import sys
 
 import numpy as np
 import pytest
+from cli_helpers import dorl
 
 TINY = ["--drones", "3", "--periods", "2", "--set", "plans.per_group=4"]
 TINY_LEARNER = ["--set", "learner.envs=2", "--set", "learner.workers=0", "--set", "learner.eval_interval=2",
                 "--set", "learner.eval_episodes=2", "--set", "learner.hidden=8", "--set", "learner.epochs=1"]
-
-
-def dorl(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "dorl_runtime", *args], capture_output=True, text=True, timeout=240)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"dorl {' '.join(args)} exited {proc.returncode}:\n{proc.stderr}")
-    return proc
 
 
 def assert_one_clear_line(proc, *words):

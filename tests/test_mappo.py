@@ -1,8 +1,6 @@
 """The MAPPO baseline: the padded timeslot vec env, and train + evaluate end to end (tiny)."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -11,17 +9,11 @@ from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.coordinator.mappo import TimeslotVecEnv
 from dorl_runtime.coordinator.rollout import VecMultiAgentEnv
 from dorl_runtime.env.traffic.testbed import load_testbed
+from cli_helpers import dorl
 
 TINY = ["--drones", "3", "--periods", "2"]
 TINY_LEARNER = ["--set", "learner.envs=2", "--set", "learner.workers=0", "--set", "learner.eval_interval=2",
                 "--set", "learner.eval_episodes=2", "--set", "learner.hidden=8", "--set", "learner.epochs=1"]
-
-
-def dorl(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "dorl_runtime", *args], capture_output=True, text=True, timeout=240)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"dorl {' '.join(args)} exited {proc.returncode}:\n{proc.stderr}")
-    return proc
 
 
 @pytest.fixture(scope="module")
