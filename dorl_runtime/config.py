@@ -70,6 +70,19 @@ class RewardConfig(_Section):
     alpha3: float = Field(1.0, ge=0, description="Weight of energy cost.")
 
 
+class EposSection(_Section):
+    """EPOS plan selection in the world model (§5.3, SPEC §3)."""
+
+    iterations: int = Field(40, ge=1, le=10_000, description="I-EPOS iterations per selection (SPEC §3: 40).")
+    converge_after: int = Field(
+        2, ge=0, le=10_000,
+        description="Stop early once the global cost has not changed for this many iterations "
+        "(0: always run every iteration). On the drones' plans the cost settles after ~5 "
+        "iterations and the final cost is within 0.03 % of the 40-iteration one, at 1/8 of the work "
+        "(README, EPOS).",
+    )
+
+
 class ScenarioConfig(_Section):
     """A DO-RL scenario: map, stations, swarm, horizon, energy, plans, reward and seeds."""
 
@@ -83,6 +96,7 @@ class ScenarioConfig(_Section):
     energy: EnergyConfig = Field(default_factory=EnergyConfig, description="Drone power model.")
     plans: PlanConfig = Field(default_factory=PlanConfig, description="Plan generation.")
     reward: RewardConfig = Field(default_factory=RewardConfig, description="Objective weights.")
+    epos: EposSection = Field(default_factory=EposSection, description="EPOS plan selection.")
     testbed: str = Field(
         "dense",
         min_length=1,

@@ -15,7 +15,7 @@ def _candidates(drones=12, plans=16, cells=16, slots=10, seed=0):
         for _ in range(plans):
             t = np.arange(int(rng.integers(2, slots)))
             ones.append(rng.integers(0, cells) * slots + t)
-        out.append(CandidatePlans(ones=tuple(ones), costs=np.round(rng.random(plans) * 0.5, 3), dim=cells * slots))
+        out.append(CandidatePlans.from_ones(tuple(ones), np.round(rng.random(plans) * 0.5, 3), cells * slots))
     goal = (rng.random(cells * slots) < 0.3).astype(float)
     return out, goal
 

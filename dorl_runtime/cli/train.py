@@ -132,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dorl_runtime.coordinator.methods import TRAIN_METHODS
     from dorl_runtime.coordinator.numpy_policy import PolicyFileError
-    from dorl_runtime.coordinator.rollout import WorkerError
+    from dorl_runtime.coordinator.vecenv import WorkerError
     from dorl_runtime.coordinator.selectors import SelectorUnavailable
     from dorl_runtime.coordinator.trainer import CHECKPOINT_FILE, CheckpointError, convergence_episode
     from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed

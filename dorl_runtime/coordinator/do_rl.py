@@ -16,7 +16,7 @@ import numpy as np
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.coordinator.numpy_policy import NumpyPolicy
-from dorl_runtime.coordinator.rollout import WorldVecEnv
+from dorl_runtime.coordinator.vecenv import WorldVecEnv
 from dorl_runtime.coordinator.trainer import Trainer
 from dorl_runtime.env.metrics import METRIC_NAMES
 

@@ -119,7 +119,7 @@ class TimeslotVecEnv:
         return np.stack([s.reset(x) for s, x in zip(self._slots, seeds)]).astype(np.float32)
 
     def step(self, actions: np.ndarray):
-        from dorl_runtime.coordinator.rollout import VecStep
+        from dorl_runtime.coordinator.vecenv import VecStep
 
         actions = np.asarray(actions, dtype=np.int64)
         if actions.shape != (self._active, self.n_agents):

@@ -99,7 +99,8 @@ def _epos(req: EvalRequest) -> list[EpisodeResult]:
 
     if resolve_selector(req.selector) != "epos":
         raise MethodError("the epos method needs the EPOS selector (dorl_runtime.epos.selector)")
-    world = World(_eval_cfg(req), req.values, make_selector("epos"), random_destinations=True)
+    cfg = _eval_cfg(req)
+    world = World(cfg, req.values, make_selector("epos", cfg), random_destinations=True)
     return [run_episode(world, "random-directions", seed=s) for s in req.seeds]
 
 
@@ -110,7 +111,8 @@ def _do_rl(req: EvalRequest) -> list[EpisodeResult]:
     policy = NumpyPolicy.load(path)
     if policy.meta.get("method", "do-rl") != "do-rl":
         raise MethodError(f"{path} is a {policy.meta.get('method')!r} policy, not a do-rl one")
-    world = World(_eval_cfg(req), req.values, make_selector(req.selector))
+    cfg = _eval_cfg(req)
+    world = World(cfg, req.values, make_selector(req.selector, cfg))
     policy.check_fits(world.obs_dim, world.U)
     trained = policy.meta.get("env", {}).get("selector")
     if trained and trained != resolve_selector(req.selector):

@@ -12,6 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from dorl_runtime.config import ScenarioConfig
+
 from dorl_runtime.env.selection import (
     CandidatePlans,
     PlanSelector,
@@ -44,7 +46,8 @@ def resolve_selector(name: str) -> str:
     return name
 
 
-def make_selector(name: str) -> PlanSelector:
+def make_selector(name: str, cfg: ScenarioConfig | None = None) -> PlanSelector:
+    """The named selector; EPOS takes its iterations and early stop from `cfg.epos`."""
     name = resolve_selector(name)
     if name == "epos":
         try:
@@ -53,7 +56,7 @@ def make_selector(name: str) -> PlanSelector:
             raise SelectorUnavailable(f"the EPOS selector is not available ({err})") from None
         # bytes are measured for the communication-cost study, not needed to select; skipping the
         # encoding makes a selection several times cheaper
-        return EposSelector(measure_bytes=False)
+        return EposSelector.from_config((cfg or ScenarioConfig()).epos, measure_bytes=False)
     if name == "sequential-greedy":
         return SequentialGreedySelector()
     return RandomSelector()

@@ -36,7 +36,7 @@ class DroneSensingEnv(ParallelEnv):
             # EPOS is the real selector (SPEC §3); imported here because epos builds on env.
             from dorl_runtime.epos.selector import EposSelector
 
-            selector = EposSelector()
+            selector = EposSelector.from_config(cfg.epos)
         self.world = World(cfg, values, selector)
         self.possible_agents = [f"drone_{u}" for u in range(cfg.drones)]
         self.agents: list[str] = []

@@ -67,11 +67,27 @@ class PlanBook:
         return m.reshape(self.cells, self.slots)
 
     def candidates(self, drone: int, action: int) -> CandidatePlans:
-        lo = self.index(drone, action, 0)
-        hi = lo + self.per_group
-        cut = self.offsets[lo : hi + 1]
-        ones = tuple(np.split(self.ones[cut[0] : cut[-1]], cut[1:-1] - cut[0]))
-        return CandidatePlans(ones=ones, costs=self.cost[lo:hi], dim=self.cells * self.slots)
+        return self.candidate_groups([action], drones=[drone])[0]
+
+    def candidate_groups(self, actions, drones=None) -> list[CandidatePlans]:
+        """The candidates of group actions[i] of drone drones[i] (default: drone i), built in
+        one vectorised pass: each plan's ones sorted and padded with N·S."""
+        acts = np.asarray(actions, dtype=np.int64)
+        us = np.arange(len(acts)) if drones is None else np.asarray(drones, dtype=np.int64)
+        L, dim = self.per_group, self.cells * self.slots
+        plans = ((us * N_ACTIONS + acts)[:, None] * L + np.arange(L)[None, :]).ravel()
+        starts, lengths = self.offsets[plans], self.offsets[plans + 1] - self.offsets[plans]
+        padded = np.full((len(plans), max(1, int(lengths.max(initial=0)))), dim, dtype=np.int64)
+        rows = np.repeat(np.arange(len(plans)), lengths)
+        first = np.cumsum(lengths) - lengths
+        cols = np.arange(int(lengths.sum())) - np.repeat(first, lengths)
+        padded[rows, cols] = self.ones[np.repeat(starts, lengths) + cols]
+        padded.sort(axis=1)
+        cost = self.cost[plans]
+        return [
+            CandidatePlans(padded=padded[i * L : (i + 1) * L], costs=cost[i * L : (i + 1) * L], dim=dim)
+            for i in range(len(acts))
+        ]
 
     @cached_property
     def total(self) -> int:

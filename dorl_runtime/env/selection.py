@@ -17,29 +17,55 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class CandidatePlans:
-    """One agent's candidate plans: `ones[l]` are the flat indices where plan l is 1."""
+    """One agent's candidate plans as an (L, K) matrix of flat indices: row l holds the indices
+    where plan l is 1, sorted, padded at the end with `dim` (an index twice counts 2).
 
-    ones: tuple[np.ndarray, ...]
+    The padded matrix is what selectors compute with (one gather scores every plan), and what a
+    period's `PlanBook` slices without copying; `from_ones` builds it from a list of index arrays.
+    """
+
+    padded: np.ndarray
     costs: np.ndarray
     dim: int
 
     def __post_init__(self) -> None:
-        if len(self.ones) == 0:
+        if self.padded.ndim != 2 or self.padded.shape[0] == 0:
             raise ValueError("an agent must offer at least one plan")
-        if len(self.ones) != len(self.costs):
-            raise ValueError(f"{len(self.ones)} plans but {len(self.costs)} costs")
+        if self.padded.shape[0] != len(self.costs):
+            raise ValueError(f"{self.padded.shape[0]} plans but {len(self.costs)} costs")
+
+    @classmethod
+    def from_ones(cls, ones: Sequence[np.ndarray], costs, dim: int) -> CandidatePlans:
+        if len(ones) == 0:
+            raise ValueError("an agent must offer at least one plan")
+        rows = [np.sort(np.asarray(o, dtype=np.int64).ravel()) for o in ones]
+        for l, r in enumerate(rows):
+            if r.size and (r[0] < 0 or r[-1] >= dim):
+                raise ValueError(f"plan {l} has an index outside [0, {dim})")
+        padded = np.full((len(rows), max(1, max(r.size for r in rows))), dim, dtype=np.int64)
+        for l, r in enumerate(rows):
+            padded[l, : r.size] = r
+        return cls(padded=padded, costs=np.asarray(costs, dtype=np.float64), dim=dim)
 
     def __len__(self) -> int:
-        return len(self.ones)
+        return int(self.padded.shape[0])
+
+    @property
+    def ones(self) -> tuple[np.ndarray, ...]:
+        """Each plan's flat indices (for references and small instances)."""
+        return tuple(row[row < self.dim] for row in self.padded)
+
+    def plan(self, l: int) -> np.ndarray:
+        row = self.padded[l]
+        return row[row < self.dim]
 
     def dense(self) -> np.ndarray:
         """(L, dim) float64 matrix; for small instances and references only."""
-        out = np.zeros((len(self.ones), self.dim))
-        for l, idx in enumerate(self.ones):
-            np.add.at(out[l], idx, 1.0)
-        return out
+        out = np.zeros((len(self), self.dim + 1))
+        np.add.at(out, (np.arange(len(self))[:, None], self.padded), 1.0)
+        return out[:, : self.dim]
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,7 +90,7 @@ def aggregate(candidates: Sequence[CandidatePlans], indices: Sequence[int]) -> n
     dim = candidates[0].dim
     total = np.zeros(dim, dtype=np.int64)
     for cand, i in zip(candidates, indices):
-        np.add.at(total, cand.ones[i], 1)
+        np.add.at(total, cand.plan(i), 1)
     return total
 
 
@@ -89,14 +115,15 @@ class SequentialGreedySelector:
         self, candidates: Sequence[CandidatePlans], goal: np.ndarray, *, seed: int
     ) -> SelectionResult:
         goal = np.asarray(goal, dtype=np.float64)
-        running = np.zeros_like(goal)
+        running = np.zeros(goal.size + 1)  # the last slot is the padding's, and stays 0
+        resid = np.zeros(goal.size + 1)
         chosen: list[int] = []
         for cand in candidates:
             # ||r + p - g||² - ||r - g||² = Σ_{i∈p} (2(r_i - g_i) + 1) for 0/1 plans
-            resid = 2.0 * (running - goal) + 1.0
-            deltas = np.array([resid[idx].sum() for idx in cand.ones])
+            resid[:-1] = 2.0 * (running[:-1] - goal) + 1.0
+            deltas = resid[cand.padded].sum(axis=1)
             order = np.lexsort((np.arange(len(cand)), cand.costs, deltas))
             best = int(order[0])
             chosen.append(best)
-            np.add.at(running, cand.ones[best], 1.0)
+            np.add.at(running, cand.plan(best), 1.0)
         return SelectionResult(tuple(chosen))

@@ -143,7 +143,7 @@ class World:
             raise ValueError(f"need one direction in 0..{N_ACTIONS - 1} per drone ({self.U}), got {actions!r}")
         if self.selector is None:
             raise WorldError("this world has no plan selector; pass one, or use execute()")
-        cands = [self.book.candidates(u, int(a)) for u, a in enumerate(acts)]
+        cands = self.book.candidate_groups(acts)
         result: SelectionResult = self.selector.select(
             cands, self.target.ravel().astype(np.float64), seed=int(self.rng.integers(2**31))
         )

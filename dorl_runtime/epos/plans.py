@@ -74,6 +74,27 @@ class PlanSet:
         return cls._sparse(dim, costs, idx, val, unit)
 
     @classmethod
+    def from_padded(cls, padded: np.ndarray, costs: Sequence[float] | np.ndarray, dim: int) -> PlanSet:
+        """Sparse plans from an (L, K) matrix of flat indices, each row sorted and padded with
+        `dim` at its end (`CandidatePlans.padded`); repeated indices are counted."""
+        padded = np.asarray(padded)
+        costs = np.asarray(costs, dtype=np.float64)
+        if padded.ndim != 2 or padded.shape[0] == 0 or costs.shape != (padded.shape[0],):
+            raise ValueError(f"{padded.shape[0] if padded.ndim == 2 else 0} plans but {costs.size} costs")
+        if padded.size and (padded.min() < 0 or padded.max() > dim):
+            bad = int(np.argmax((padded < 0).any(axis=1) | (padded > dim).any(axis=1)))
+            raise ValueError(f"plan {bad} has an index outside [0, {dim})")
+        if padded.shape[1] > 1:
+            step = np.diff(padded, axis=1)
+            if (step < 0).any():
+                raise ValueError("padded plans must be sorted per row, with the padding at the end")
+            if ((step == 0) & (padded[:, 1:] < dim)).any():  # a repeated index: count it
+                return cls.from_ones([row[row < dim] for row in padded], costs, dim)
+        idx = np.array(padded, dtype=np.int64)  # own copy: the caller's matrix may be a view
+        val = (idx < dim).astype(np.float64)
+        return cls._sparse(dim, costs, idx, val, True)
+
+    @classmethod
     def from_dense_auto(cls, values: np.ndarray, costs) -> PlanSet:
         """Sparse where the plans are integer-valued and mostly zero, dense otherwise."""
         values = np.asarray(values, dtype=np.float64)

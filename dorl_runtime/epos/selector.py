@@ -31,6 +31,7 @@ class EposSelector:
     alpha: float | tuple[float, ...] = 0.0
     beta: float | tuple[float, ...] = 0.0
     iterations: int = 40
+    converge_after: int | None = None  # stop once the global cost is unchanged this many iterations
     children: int = 2
     engine: str = "fast"
     measure_bytes: bool = True
@@ -42,13 +43,19 @@ class EposSelector:
 
     def config(self, seed: int) -> EposConfig:
         return EposConfig(global_cost=self.global_cost, local_cost=self.local_cost, alpha=_weights(self.alpha),
-                          beta=_weights(self.beta), iterations=self.iterations, children=self.children, seed=seed)
+                          beta=_weights(self.beta), iterations=self.iterations, children=self.children, seed=seed,
+                          converge_after=self.converge_after)
+
+    @classmethod
+    def from_config(cls, section, **kw) -> EposSelector:
+        """The selector a scenario's `epos` section describes (`dorl_runtime.config.EposSection`)."""
+        return cls(iterations=section.iterations, converge_after=section.converge_after or None, **kw)
 
     def run(self, candidates: Sequence[CandidatePlans], goal: np.ndarray, *, seed: int) -> EposResult:
         """The full EPOS result (every iteration's costs and selections)."""
         if not candidates:
             raise ValueError("no candidates to select from")
-        plans = tuple(PlanSet.from_ones(c.ones, c.costs, c.dim) for c in candidates)
+        plans = tuple(PlanSet.from_padded(c.padded, c.costs, c.dim) for c in candidates)
         problem = EposProblem(plans=plans, goal=np.asarray(goal, dtype=np.float64))
         cfg = self.config(seed)
         if self.engine == "cores":

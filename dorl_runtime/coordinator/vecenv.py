@@ -1,0 +1,301 @@
+"""Environments for the trainer: several worlds side by side, stepped in worker processes.
+
+`VecMultiAgentEnv` is all the trainer asks of an environment: E episodes of U agents stepped
+together, (E, U, D) observations in, (E, U) actions out, (E, U) rewards back, every episode the
+same fixed length (`horizon`). `WorldVecEnv` is that for the period-level DO-RL `World`; the
+timeslot environment of the MAPPO baseline can implement the same five members and reuse the
+trainer unchanged.
+
+`WorldVecEnv` steps its worlds in the training process or spreads them over worker processes
+(spawned, and this module never imports torch, so a worker neither loads it nor inherits its
+threads). Each world is reset from its own episode seed,
+so which process steps it changes nothing in the results.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import time
+import traceback
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from dorl_runtime.config import ScenarioConfig
+from dorl_runtime.env.grid import N_ACTIONS
+
+
+# -- the environment interface -----------------------------------------------------------------
+
+
+@dataclass
+class VecStep:
+    obs: np.ndarray  # (E, U, D) float32, observations after the step
+    rewards: np.ndarray  # (E, U) float64
+    dones: np.ndarray  # (E,) bool: the episode ended with this step
+    infos: list[dict[str, Any]] = field(default_factory=list)  # per env; "episode" metrics at the end
+
+
+@runtime_checkable
+class VecMultiAgentEnv(Protocol):
+    num_envs: int  # at most this many episodes at once
+    n_agents: int
+    obs_dim: int
+    n_actions: int
+    horizon: int  # steps per episode, the same for all
+
+    def reset(self, seeds: Sequence[int]) -> np.ndarray:
+        """Start len(seeds) ≤ num_envs episodes, episode i from seeds[i]; (len(seeds), U, D)."""
+        ...
+
+    def step(self, actions: np.ndarray) -> VecStep:
+        """actions (E, U) for the E episodes started by the last reset."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """What the episodes are (scenario, selector, …): stored with checkpoints and policies."""
+        ...
+
+    def close(self) -> None: ...
+
+
+def episode_seed(base: int, index: int) -> int:
+    """The seed of training episode `index` of a run seeded `base` (independent streams)."""
+    return int(np.random.SeedSequence([base, index]).generate_state(1)[0])
+
+
+# -- the DO-RL worlds ---------------------------------------------------------------------------
+
+
+class _Slot:
+    """One World and the outcomes of its current episode."""
+
+    def __init__(self, cfg: ScenarioConfig, values: np.ndarray, selector: str, random_destinations: bool) -> None:
+        from dorl_runtime.coordinator.selectors import TimedSelector, make_selector
+        from dorl_runtime.env.world import World
+
+        self.selector = TimedSelector(make_selector(selector, cfg))
+        self.world = World(cfg, values, self.selector, random_destinations=random_destinations)
+        self.outcomes: list = []
+        self.t_world = 0.0
+        self.t_observe = 0.0
+
+    def reset(self, seed: int) -> np.ndarray:
+        t0 = time.perf_counter()
+        self.world.reset(seed=int(seed))
+        self.outcomes = []
+        t1 = time.perf_counter()
+        obs = self.world.observations()
+        self.t_world += t1 - t0
+        self.t_observe += time.perf_counter() - t1
+        return obs
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict]:
+        from dorl_runtime.env.episodes import EpisodeResult
+
+        t0 = time.perf_counter()
+        out = self.world.step(actions)
+        self.outcomes.append(out)
+        t1 = time.perf_counter()
+        obs = self.world.observations()
+        self.t_observe += time.perf_counter() - t1
+        self.t_world += t1 - t0
+        info: dict[str, Any] = {}
+        if self.world.done:
+            info["episode"] = EpisodeResult("do-rl", 0, tuple(self.outcomes)).mean_metrics()
+            info["start"] = int(self.world.start)
+        return obs, out.rewards, self.world.done, info
+
+    def timings(self) -> dict[str, float]:
+        sel = self.selector.seconds
+        return {"selection": sel, "world": self.t_world - sel, "observe": self.t_observe}
+
+
+def _worker_main(conn, cfg_json: str, values: np.ndarray, selector: str, random_destinations: bool, n: int) -> None:
+    """A worker process: owns n worlds, answers reset/step/timings until told to close."""
+    # Ctrl-C reaches the whole process group; the trainer decides when to stop and closes its
+    # workers itself, so a worker must not die mid-rollout from the user's first Ctrl-C
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        cfg = ScenarioConfig.model_validate_json(cfg_json)
+        slots = [_Slot(cfg, values, selector, random_destinations) for _ in range(n)]
+        conn.send(("ok", None))
+    except Exception:  # report the failure to the parent instead of dying silently
+        conn.send(("error", traceback.format_exc()))
+        return
+    while True:
+        try:
+            cmd, arg = conn.recv()
+        except EOFError:
+            return
+        try:
+            if cmd == "reset":
+                conn.send(("ok", [s.reset(seed) for s, seed in zip(slots, arg)]))
+            elif cmd == "step":
+                conn.send(("ok", [s.step(a) for s, a in zip(slots, arg)]))
+            elif cmd == "timings":
+                conn.send(("ok", [s.timings() for s in slots]))
+            elif cmd == "close":
+                conn.send(("ok", None))
+                return
+        except Exception:
+            conn.send(("error", traceback.format_exc()))
+
+
+class WorkerError(RuntimeError):
+    """A world failed inside a worker process; the message carries its traceback."""
+
+
+class WorldVecEnv:
+    """E DO-RL worlds (period-level, SPEC §4) as one `VecMultiAgentEnv`."""
+
+    def __init__(
+        self,
+        cfg: ScenarioConfig,
+        values: np.ndarray,
+        n_envs: int,
+        selector: str = "auto",
+        workers: int = 0,
+        random_destinations: bool = False,
+    ) -> None:
+        from dorl_runtime.coordinator.selectors import resolve_selector
+        from dorl_runtime.env.world import World
+
+        self.cfg = cfg
+        self.selector = resolve_selector(selector)
+        probe = World(cfg, values)  # validates scenario against testbed here, with a clear error
+        self.num_envs = n_envs
+        self.n_agents = cfg.drones
+        self.obs_dim = probe.obs_dim
+        self.n_actions = N_ACTIONS
+        self.horizon = cfg.periods
+        self.random_destinations = random_destinations
+        self.workers = min(workers, n_envs)
+        self._active = 0
+        self._procs: list = []
+        self._conns: list = []
+        self._rpc_s = 0.0
+        if self.workers == 0:
+            self._slots = [_Slot(cfg, values, self.selector, random_destinations) for _ in range(n_envs)]
+        else:
+            ctx = mp.get_context("spawn")
+            # slot i lives in worker i % W, so a partial rollout (fewer seeds) still uses all workers
+            counts = [len(range(w, n_envs, self.workers)) for w in range(self.workers)]
+            for w in range(self.workers):
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(
+                    target=_worker_main,
+                    args=(child, cfg.model_dump_json(exclude_computed_fields=True), np.asarray(values), self.selector, random_destinations, counts[w]),
+                    daemon=True,
+                )
+                proc.start()
+                child.close()
+                self._procs.append(proc)
+                self._conns.append(parent)
+            for conn in self._conns:
+                self._recv(conn)
+
+    # -- plumbing ---------------------------------------------------------------------------
+
+    def _recv(self, conn):
+        proc = self._procs[self._conns.index(conn)]
+        # poll instead of a bare recv: a worker that dies (killed, out of memory, a failed
+        # spawn) must surface as an error, not hang the trainer forever
+        while not conn.poll(1.0):
+            if not proc.is_alive():
+                raise WorkerError(
+                    f"worker process {proc.pid} died (exit code {proc.exitcode}); when a script starts "
+                    "training, guard it with `if __name__ == '__main__':` (worker processes are spawned)"
+                )
+        try:
+            status, payload = conn.recv()
+        except EOFError:
+            raise WorkerError(f"worker process {proc.pid} closed its pipe (exit code {proc.exitcode})") from None
+        if status == "error":
+            raise WorkerError(f"a world failed in a worker process:\n{payload}")
+        return payload
+
+    def _scatter(self, cmd: str, items: Sequence) -> list:
+        """Send items[i] to slot i (in its worker); gather the answers in slot order."""
+        if self.workers == 0:
+            if cmd == "reset":
+                return [s.reset(x) for s, x in zip(self._slots, items)]
+            return [s.step(x) for s, x in zip(self._slots, items)]
+        t = time.perf_counter()
+        W = self.workers
+        per = [list(items[w::W]) for w in range(W)]
+        busy = [w for w in range(W) if per[w]]
+        for w in busy:
+            self._conns[w].send((cmd, per[w]))
+        answers = {w: self._recv(self._conns[w]) for w in busy}
+        out = [answers[i % W][i // W] for i in range(len(items))]
+        self._rpc_s += time.perf_counter() - t
+        return out
+
+    # -- VecMultiAgentEnv ----------------------------------------------------------------------
+
+    def reset(self, seeds: Sequence[int]) -> np.ndarray:
+        if not 1 <= len(seeds) <= self.num_envs:
+            raise ValueError(f"reset needs 1..{self.num_envs} seeds, got {len(seeds)}")
+        self._active = len(seeds)
+        return np.stack(self._scatter("reset", [int(s) for s in seeds])).astype(np.float32)
+
+    def step(self, actions: np.ndarray) -> VecStep:
+        actions = np.asarray(actions, dtype=np.int64)
+        if actions.shape != (self._active, self.n_agents):
+            raise ValueError(f"need actions of shape ({self._active}, {self.n_agents}), got {actions.shape}")
+        res = self._scatter("step", list(actions))
+        return VecStep(
+            obs=np.stack([r[0] for r in res]).astype(np.float32),
+            rewards=np.stack([r[1] for r in res]).astype(np.float64),
+            dones=np.array([r[2] for r in res], dtype=bool),
+            infos=[r[3] for r in res],
+        )
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "env": "do-rl-world",
+            "scenario": self.cfg.model_dump(mode="json", exclude_computed_fields=True),
+            "selector": self.selector,
+            "random_destinations": self.random_destinations,
+        }
+
+    def timings(self) -> dict[str, float]:
+        """Seconds spent in plan generation/execution ('world'), in selection, in building
+        observations (summed over worlds, i.e. CPU time across workers) and, with workers,
+        the wall time the trainer waited on them ('workers_wall')."""
+        if self.workers == 0:
+            rows = [s.timings() for s in self._slots]
+        else:
+            rows = []
+            for conn in self._conns:
+                conn.send(("timings", None))
+            for conn in self._conns:
+                rows.extend(self._recv(conn))
+        out = {k: float(sum(r[k] for r in rows)) for k in ("world", "selection", "observe")}
+        if self.workers:
+            out["workers_wall"] = self._rpc_s
+        return out
+
+    def close(self) -> None:
+        for conn in self._conns:
+            try:
+                conn.send(("close", None))
+                conn.recv()
+            except (OSError, EOFError, BrokenPipeError):
+                pass
+            conn.close()
+        for proc in self._procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+        self._procs, self._conns = [], []
+
+    def __enter__(self) -> "WorldVecEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
