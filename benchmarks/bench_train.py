@@ -57,6 +57,8 @@ def main() -> None:
     ap.add_argument("--breakdown-episodes", type=int, default=48, help="Episodes of the in-process breakdown run.")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--selector", default="auto")
+    ap.add_argument("--torch-threads", type=int, default=None, help="learner.torch_threads of the throughput run (default: the learner's).")
+    ap.add_argument("--skip-breakdown", action="store_true")
     args = ap.parse_args()
 
     cfg = ScenarioConfig(drones=16, periods=8)
@@ -65,8 +67,14 @@ def main() -> None:
 
     # 1. breakdown, everything in this process
     n = args.breakdown_episodes
+    if not args.skip_breakdown:
+        breakdown(cfg, values, n, args.selector)
+    throughput(cfg, values, args)
+
+
+def breakdown(cfg, values, n, selector) -> None:
     lc = LearnerConfig(episodes=n, workers=0, eval_interval=n, eval_episodes=8, checkpoint_interval=n)
-    wall, t, env_t = run(cfg, lc, values, args.selector)
+    wall, t, env_t = run(cfg, lc, values, selector)
     parts = {
         "plan generation + execution (world)": env_t["world"],
         "plan selection": env_t["selection"],
@@ -78,7 +86,7 @@ def main() -> None:
     }
     # the evaluation worlds are a separate env: their time is in "evaluation", not in env_t
     accounted = sum(parts.values())
-    print(f"\nbreakdown, {n} episodes in process (selector {args.selector}): {wall:.1f} s, "
+    print(f"\nbreakdown, {n} episodes in process (selector {selector}): {wall:.1f} s, "
           f"{n / wall:.2f} episodes/s")
     for k, v in parts.items():
         print(f"  {k:40s} {v:7.2f} s  {100 * v / wall:5.1f} %  {1e3 * v / n:8.1f} ms/episode")
@@ -87,9 +95,14 @@ def main() -> None:
     per_period_world = 1e3 * env_t["world"] / (n * cfg.periods)
     print(f"  per period: selection {per_period_sel:.1f} ms, world {per_period_world:.1f} ms")
 
-    # 2. throughput with the default configuration
+
+
+def throughput(cfg, values, args) -> None:
+    """2. throughput with the default configuration"""
     n = args.episodes
     lc = LearnerConfig(episodes=n, workers=args.workers)
+    if args.torch_threads:
+        lc = lc.model_copy(update={"torch_threads": args.torch_threads})
     wall, t, env_t = run(cfg, lc, values, args.selector)
     eps = n / wall
     est = TARGET_EPISODES / eps
