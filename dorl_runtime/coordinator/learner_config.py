@@ -103,10 +103,11 @@ class LearnerConfig(BaseModel):
     eval_episodes: int = Field(8, ge=1, le=10_000, description="Evaluation-split episodes per evaluation (greedy actions, fixed seeds 0..n-1).")
     checkpoint_interval: int = Field(250, ge=1, le=10_000_000, description="Write the resumable checkpoint every this many episodes (and at the end).")
     torch_threads: int = Field(
-        2, ge=1, le=256,
+        1, ge=1, le=256,
         description="torch intra-op threads; keep it equal across --resume for bit-identical results. "
-        "2: the PPO update runs while the workers wait, so it may use both cores of the 2-core "
-        "machine (update 5.1 s instead of 7.1 s per 300 episodes, benchmarks/bench_train.py).",
+        "1: more threads speed the PPO update up on an idle machine (5.1 s instead of 7.1 s per "
+        "300 episodes with 2), but torch's OpenMP threads spin after each policy call and steal the "
+        "workers' cores during rollouts: on a loaded 2-core machine training ran 10× slower.",
     )
 
 
