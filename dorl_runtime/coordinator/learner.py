@@ -6,18 +6,29 @@ of `chunk_length` steps started from the hidden states stored in the rollout —
 surrogate and entropy for the actor and the clipped (Huber) value loss on normalised targets for
 the critic, each network with its own Adam and gradient clipping. All randomness comes from the
 `rng` passed in, so an update is a pure function of (state, rollout, rng).
+
+A rollout may carry a step mask (MAPPO's no-op padded minutes): masked steps count for nothing in
+the losses (policy, value, entropy), the advantage standardisation and the value normaliser, and
+GAE passes over them (`ppo.gae`). Without a mask (DO-RL) every step counts, as before.
+
+Two kernels compute the same update (`LearnerConfig.recurrent_kernel`): `torch` (nn.GRU and
+autograd; DO-RL's) and `bptt` (`bptt.py`: packed chunks, hand-written backpropagation through
+time and a per-segment input projection; MAPPO's, about twice as fast on its 240-step episodes).
 """
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from dorl_runtime.coordinator import bptt
 from dorl_runtime.coordinator.critic import CentralCritic
 from dorl_runtime.coordinator.learner_config import LearnerConfig
-from dorl_runtime.coordinator.policy import RecurrentActor
+from dorl_runtime.coordinator.policy import NORM_EPS, RecurrentActor
 from dorl_runtime.coordinator.ppo import (
     IdentityNorm,
     RunningNorm,
@@ -34,9 +45,44 @@ def chunk_starts(T: int, length: int) -> np.ndarray:
     return np.arange(0, T, min(length, T))
 
 
+def _one_thread(fn):
+    torch.set_num_threads(1)  # this thread's ops on one core, like the caller's
+    return fn()
+
+
+@dataclass
+class _Packed:
+    """One packed minibatch of the bptt kernel: Lp steps × N rows (chunk, agent)."""
+
+    tt: np.ndarray  # (Lp, B) time of each chunk step
+    ee: np.ndarray  # (Lp, B) env of each chunk
+    m: np.ndarray  # (Lp, B, U) step mask
+    perm: np.ndarray  # (N,) packed row → chunk·U + agent
+    counts: list[int]  # rows still running at each step
+    pt: torch.Tensor  # (Lp, N) time, env, agent of each packed row step
+    pe: torch.Tensor
+    pu: torch.Tensor
+    jt: torch.Tensor  # (Lp, B) the swarm steps (for the critic's joint part)
+    je: torch.Tensor
+    col: torch.Tensor  # (N,) each packed row's chunk column
+    mask: torch.Tensor  # (Lp, N)
+    ha0: torch.Tensor  # (layers, N, H) hidden states at the chunk starts
+    hc0: torch.Tensor
+
+
+def resolve_kernel(cfg: LearnerConfig) -> str:
+    """'auto' is the torch kernel here; the MAPPO trainer builder resolves it to 'bptt'."""
+    return "torch" if cfg.recurrent_kernel == "auto" else cfg.recurrent_kernel
+
+
 class PPOLearner:
-    def __init__(self, cfg: LearnerConfig, obs_dim: int, n_agents: int, n_actions: int) -> None:
+    def __init__(self, cfg: LearnerConfig, obs_dim: int, n_agents: int, n_actions: int,
+                 obs_static_dims: int = 0) -> None:
         self.cfg = cfg
+        self.kernel = resolve_kernel(cfg)
+        if not 0 <= obs_static_dims <= obs_dim:
+            raise ValueError(f"obs_static_dims must be in 0..{obs_dim}, got {obs_static_dims}")
+        self.obs_static_dims = int(obs_static_dims)
         torch.manual_seed(cfg.seed)  # network init is the only torch randomness
         ids = n_agents if cfg.agent_id else 0
         self.actor = RecurrentActor(obs_dim, n_actions, cfg.hidden, cfg.layers, cfg.feature_norm, ids, cfg.head_gain)
@@ -60,14 +106,28 @@ class PPOLearner:
             rewards = np.broadcast_to(rewards.mean(-1, keepdims=True), rewards.shape)
         dones = np.broadcast_to(ro.dones[..., None], rewards.shape)
         last = np.zeros(rewards.shape[1:])
-        return gae(rewards, values, dones, last, self.cfg.gamma, self.cfg.gae_lambda)
+        return gae(rewards, values, dones, last, self.cfg.gamma, self.cfg.gae_lambda, ro.mask)
+
+    def critic_after_rollout(self) -> bool:
+        """The bptt kernel evaluates the critic once over the finished rollout (`fill_values`)
+        instead of once per step inside it."""
+        return self.kernel == "bptt"
+
+    def fill_values(self, ro: Rollout) -> None:
+        """The critic's values and hidden states of a rollout collected without the critic."""
+        so = bptt.SegmentedObs.build(ro.obs, self.obs_static_dims, self.critic.agent_ids, NORM_EPS)
+        ro.values, ro.critic_h = bptt.critic_values(self.critic, so, self.obs_static_dims)
+        ro.values = ro.values.astype(np.float32)
+        ro.segmented = so
 
     def update(self, ro: Rollout, rng: np.random.Generator) -> dict[str, float]:
+        if self.kernel == "bptt":
+            return self._update_bptt(ro, rng)
         cfg = self.cfg
         T, E, U = ro.rewards.shape
         adv, returns = self.advantages(ro)
         if cfg.normalize_advantages:
-            adv = standardise(adv)
+            adv = standardise(adv, mask=ro.mask)
         starts = chunk_starts(T, cfg.chunk_length)
         L = min(cfg.chunk_length, T)
         chunks = np.array([(e, s) for e in range(E) for s in starts], dtype=np.int64)
@@ -87,14 +147,19 @@ class PPOLearner:
                 valid = tt < T
                 tt = np.minimum(tt, T - 1)
                 ee = np.broadcast_to(e[None, :], tt.shape)
-                mask = torch.from_numpy(np.broadcast_to(valid[..., None], (L, len(mb), U)).astype(np.float32))
+                mask_np = np.broadcast_to(valid[..., None], (L, len(mb), U)).astype(np.float32)
+                if ro.mask is not None:
+                    mask_np = mask_np * ro.mask[tt, ee]
+                mask = torch.from_numpy(mask_np)
                 rows = (e[:, None] * U + np.arange(U)[None, :]).ravel()  # agent rows of the chunks' envs
                 ha0 = torch.from_numpy(ro.actor_h[s[:, None].repeat(U, 1).ravel(), :, rows].transpose(1, 0, 2).copy())
                 hc0 = torch.from_numpy(ro.critic_h[s[:, None].repeat(U, 1).ravel(), :, rows].transpose(1, 0, 2).copy())
                 ti, ei = torch.from_numpy(tt), torch.from_numpy(np.ascontiguousarray(ee))
                 obs = t_obs[ti, ei]
                 ret = returns[tt, ee]
-                self.norm = self.norm.update(ret[valid])  # MAPPO updates ValueNorm per minibatch
+                # MAPPO updates ValueNorm per minibatch (real steps only)
+                real = valid if ro.mask is None or np.all(mask_np[valid] > 0) else mask_np > 0
+                self.norm = self.norm.update(ret[real])
                 target = torch.from_numpy(np.asarray(self.norm.normalize(ret), dtype=np.float32))
 
                 logits, _ = self.actor(obs, ha0)
@@ -129,6 +194,135 @@ class PPOLearner:
         mean, std = self.norm.stats() if isinstance(self.norm, RunningNorm) else (0.0, 1.0)
         out["value_norm_mean"], out["value_norm_std"] = mean, std
         return out
+
+    def _update_bptt(self, ro: Rollout, rng: np.random.Generator) -> dict[str, float]:
+        """The same update as the torch kernel (same chunks, minibatches, losses and order of
+        optimiser steps) through `bptt.py`: packed chunks, hand-written BPTT, segmented input.
+
+        Given the advantages, the actor's and the critic's minibatch steps are independent (own
+        losses, own optimisers; only the critic reads the value normaliser), so the critic's run
+        in a second thread beside the actor's, each op on one core: deterministic, and without
+        the intra-op barriers that stall a shared machine."""
+        cfg = self.cfg
+        T, E, U = ro.rewards.shape
+        Ds = self.obs_static_dims
+        if self.actor.agent_ids != self.critic.agent_ids:
+            raise ValueError("the bptt kernel needs the same agent-id setting for actor and critic")
+        adv, returns = self.advantages(ro)
+        if cfg.normalize_advantages:
+            adv = standardise(adv, mask=ro.mask)
+        so = ro.segmented
+        if so is None:
+            so = bptt.SegmentedObs.build(ro.obs, Ds, self.actor.agent_ids, NORM_EPS)
+        batches = list(self._packed_minibatches(ro, rng))
+        t_act = torch.from_numpy(ro.actions)
+        t_logp = torch.from_numpy(ro.logp)
+        t_val = torch.from_numpy(ro.values)
+        t_adv = torch.from_numpy(adv.astype(np.float32))
+        H = cfg.hidden
+
+        def actor_steps() -> list[dict[str, float]]:
+            out = []
+            for b in batches:
+                gi = bptt.actor_gates(self.actor, so, Ds, b.pt, b.pe, b.pu)
+                y = bptt.gru_stack(self.actor.gru, gi, b.ha0, b.counts)[-1]
+                logits = self.actor.head(y)
+                logp_all = torch.log_softmax(logits, dim=-1)
+                logp = logp_all.gather(-1, t_act[b.pt, b.pe, b.pu][..., None])[..., 0]
+                pl, pstats = clipped_surrogate_loss(logp, t_logp[b.pt, b.pe, b.pu], t_adv[b.pt, b.pe, b.pu],
+                                                    cfg.clip, b.mask)
+                ent = categorical_entropy(logits, b.mask)
+                self.actor_opt.zero_grad()
+                (pl - cfg.entropy_coef * ent).backward()
+                agn = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+                self.actor_opt.step()
+                out.append({"policy_loss": pl.item(), "entropy": ent.item(), "actor_grad_norm": float(agn), **pstats})
+            return out
+
+        def critic_steps() -> list[dict[str, float]]:
+            out = []
+            gc = self.critic.gru
+            for b in batches:
+                ret = returns[b.tt, b.ee]
+                self.norm = self.norm.update(ret[b.m > 0])  # MAPPO updates ValueNorm per minibatch
+                target = torch.from_numpy(np.asarray(self.norm.normalize(ret.reshape(len(b.tt), -1)[:, b.perm]),
+                                                     dtype=np.float32))
+                x = bptt.critic_inputs(self.critic, so, Ds, b.pt, b.pe, b.pu, b.jt, b.je, b.col)
+                Lp, N = x.shape[:2]
+                gi = torch.addmm(gc.bias_ih_l0, x.reshape(Lp * N, H), gc.weight_ih_l0.t()).reshape(Lp, N, 3 * H)
+                values = self.critic.head(bptt.gru_stack(gc, gi, b.hc0, b.counts)[-1])[..., 0]
+                vl = value_loss(values, t_val[b.pt, b.pe, b.pu], target, cfg.clip, cfg.huber_delta, cfg.value_clip, b.mask)
+                self.critic_opt.zero_grad()
+                (cfg.value_coef * vl).backward()
+                cgn = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+                self.critic_opt.step()
+                out.append({"value_loss": vl.item(), "critic_grad_norm": float(cgn)})
+            return out
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            if cfg.torch_threads > 1:
+                with ThreadPoolExecutor(1) as pool:
+                    critic_job = pool.submit(_one_thread, critic_steps)
+                    a_stats = actor_steps()
+                    c_stats = critic_job.result()
+            else:
+                a_stats, c_stats = actor_steps(), critic_steps()
+        finally:
+            torch.set_num_threads(threads)
+        acc: dict[str, float] = {}
+        for row in (*a_stats, *c_stats):
+            for k, v in row.items():
+                acc[k] = acc.get(k, 0.0) + v
+        n = max(len(batches), 1)
+        out = {k: v / n for k, v in acc.items()}
+        out["minibatches"] = float(int(min(len(chunk_starts(T, cfg.chunk_length)) * E,
+                                           max(1, round(E * T / cfg.minibatch)))))
+        mean, std = self.norm.stats() if isinstance(self.norm, RunningNorm) else (0.0, 1.0)
+        out["value_norm_mean"], out["value_norm_std"] = mean, std
+        return out
+
+    def _packed_minibatches(self, ro: Rollout, rng: np.random.Generator):
+        """The torch kernel's chunks and minibatch order (same rng draws), each minibatch packed:
+        its rows (chunk, agent) sorted by length = last real step + 1, rows without one dropped."""
+        cfg = self.cfg
+        T, E, U = ro.rewards.shape
+        step_mask = np.ones((T, E, U), dtype=np.float32) if ro.mask is None else ro.mask.astype(np.float32)
+        starts = chunk_starts(T, cfg.chunk_length)
+        L = min(cfg.chunk_length, T)
+        chunks = np.array([(e, s) for e in range(E) for s in starts], dtype=np.int64)
+        n_mb = int(min(len(chunks), max(1, round(E * T / cfg.minibatch))))
+        for _epoch in range(cfg.epochs):
+            order = rng.permutation(len(chunks))
+            for mb in np.array_split(order, n_mb):
+                e, s = chunks[mb, 0], chunks[mb, 1]
+                B = len(mb)
+                tt = s[None, :] + np.arange(L)[:, None]  # (L, B) time index, padded past T
+                valid = tt < T
+                tt = np.minimum(tt, T - 1)
+                ee = np.ascontiguousarray(np.broadcast_to(e[None, :], tt.shape))
+                m = valid[..., None] * step_mask[tt, ee]  # (L, B, U)
+                real = m.reshape(L, B * U) > 0
+                length = np.where(real.any(0), L - np.argmax(real[::-1], 0), 0)
+                perm = np.argsort(-length, kind="stable")
+                perm = perm[length[perm] > 0]
+                if len(perm) == 0:
+                    continue
+                Lp = int(length[perm[0]])
+                col, uu = perm // U, perm % U  # each packed row's chunk (column) and agent
+                tt, ee, m = tt[:Lp], ee[:Lp], m[:Lp]
+                rows = e[col] * U + uu  # the packed rows' rows in the rollout
+                yield _Packed(
+                    tt=tt, ee=ee, m=m, perm=perm,
+                    counts=[int((length[perm] > t).sum()) for t in range(Lp)],
+                    pt=torch.from_numpy(tt[:, col]), pe=torch.from_numpy(ee[:, col]),
+                    pu=torch.from_numpy(uu)[None, :].expand(Lp, len(perm)),
+                    jt=torch.from_numpy(tt), je=torch.from_numpy(ee), col=torch.from_numpy(col),
+                    mask=torch.from_numpy(np.ascontiguousarray(m.reshape(Lp, B * U)[:, perm])),
+                    ha0=torch.from_numpy(ro.actor_h[s[col], :, rows].transpose(1, 0, 2).copy()),
+                    hc0=torch.from_numpy(ro.critic_h[s[col], :, rows].transpose(1, 0, 2).copy()),
+                )
 
     # -- state ----------------------------------------------------------------------------------
 

@@ -64,6 +64,14 @@ class LearnerConfig(BaseModel):
         description="Recurrent training chunk in steps (MAPPO data_chunk_length: 10); chunks start "
         "from the hidden state stored in the rollout. Episodes of T ≤ 10 periods train whole.",
     )
+    recurrent_kernel: Literal["auto", "torch", "bptt"] = Field(
+        "auto",
+        description="How the update computes the GRUs: 'torch' = nn.GRU + autograd; 'bptt' = the "
+        "same networks and gradients (up to float rounding) with a hand-written backward through "
+        "time, packed chunks that skip padded steps and a per-segment input projection "
+        "(coordinator/bptt.py), about 2x faster on MAPPO's 240-step episodes. 'auto': bptt for "
+        "MAPPO, torch for DO-RL (whose results it keeps bit for bit).",
+    )
     clip: float = Field(0.2, gt=0, lt=1, description="PPO ratio clip ε (§6.1: 0.2).")
     gamma: float = Field(0.95, ge=0, le=1, description="Discount factor γ (§6.1: 0.95).")
     gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE λ (MAPPO: 0.95).")

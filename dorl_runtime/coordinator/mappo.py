@@ -11,11 +11,17 @@ ends as soon as every drone has headed home, which can be before minute S. `Time
 pads each period to exactly S minute-steps: after a period ended early the remaining minutes of
 that slot are no-op steps — the actions are ignored, the reward is 0, the observation is the
 next period's first one. So an episode is always T·S steps (240 on the basic scenario). The
-padded transitions are not masked: since nothing the policy does there changes anything, their
-policy-gradient term has expectation zero (it adds a little variance, no bias), and the critic
-simply learns the value of waiting for the next period. Rewards arrive at the period's real last
+padded steps are masked (`VecStep.valid`): they count for nothing in the policy, value and
+entropy losses, the advantage standardisation and the value normaliser, and GAE passes over
+them (`ppo.gae`: the last real minute of a period bootstraps from the next period's first one,
+discounted by γ^(k+1) over its k padded minutes). Rewards arrive at the period's real last
 minute, so the discount γ applies per minute (γ^30 ≈ 0.21 over a 30-minute period with the
 paper's γ = 0.95).
+
+**Training speed.** `build_mappo_trainer` resolves `learner.recurrent_kernel = auto` to the
+`bptt` kernel (coordinator/bptt.py): the same update, computed with packed chunks (no work on
+padded minutes), a hand-written backward through time and the period observation's projection
+done once per period (`obs_static_dims`: its first 199 columns are constant over a period).
 
 Evaluation flies the exported numpy actor greedily (most likely action), exactly like DO-RL's,
 on the evaluation split; `dorl evaluate --method mappo` without `--checkpoint` uses
@@ -71,10 +77,12 @@ class _Slot:
         self.obs = self.world.observations()
         return self.obs
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict[str, Any]]:
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict[str, Any], bool]:
+        """(obs, rewards, done, info, real): real is False for a no-op padded step."""
         U = self.world.U
         rewards = np.zeros(U)
-        if self.padding or self.world.done:
+        real = not (self.padding or self.world.done)
+        if not real:
             self.padded_steps += 1
         else:
             rewards, out = self.world.step(actions)
@@ -95,7 +103,7 @@ class _Slot:
             info = {"episode": res.mean_metrics(), "start": int(self.world.world.start),
                     "outcomes": tuple(self.outcomes), "padded_steps": self.padded_steps}
         assert self.obs is not None
-        return self.obs, rewards, done, info
+        return self.obs, rewards, done, info, real
 
 
 class TimeslotVecEnv:
@@ -110,6 +118,8 @@ class TimeslotVecEnv:
         self.obs_dim = probe.obs_dim
         self.n_actions = N_ACTIONS
         self.horizon = cfg.periods * probe.S
+        # DO-RL's period observation leads each minute's observation and is constant over a period
+        self.obs_static_dims = probe.world.obs_dim
         self._active = 0
 
     def reset(self, seeds: Sequence[int]) -> np.ndarray:
@@ -134,6 +144,7 @@ class TimeslotVecEnv:
             rewards=np.stack([r[1] for r in res]).astype(np.float64),
             dones=np.array([r[2] for r in res], dtype=bool),
             infos=infos,
+            valid=np.array([r[4] for r in res], dtype=bool),
         )
 
     def describe(self) -> dict[str, Any]:
@@ -206,6 +217,8 @@ def build_mappo_trainer(
     trajectories; no plan selection)."""
     from dorl_runtime.coordinator.trainer import Trainer
 
+    if learner.recurrent_kernel == "auto":  # MAPPO's 240-step episodes train faster with bptt
+        learner = learner.model_copy(update={"recurrent_kernel": "bptt"})
     train_cfg = scenario.model_copy(update={"split": "train"})
     eval_cfg = scenario.model_copy(update={"split": "eval"})
     env = TimeslotVecEnv(train_cfg, values, learner.envs)

@@ -24,6 +24,7 @@ def gae(
     last_values: np.ndarray,
     gamma: float,
     lam: float,
+    mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Generalised advantage estimation over a time-major rollout.
 
@@ -31,7 +32,15 @@ def gae(
     nothing is bootstrapped from step t + 1). last_values: (...) the value of the state after
     step T − 1, used only where that step did not end its episode.
     Returns (advantages, returns) with returns = advantages + values (the value targets).
+
+    mask: (T, ...) 1 for a real step, 0 for a no-op padded one (MAPPO's timeslot padding: its
+    action is ignored and its reward is 0). A padded step is transparent: it only lets time pass,
+    so the real step before k padded steps bootstraps from the next real step discounted by
+    γ^(k+1), and λ counts real steps; the padded steps' own values are never used and their
+    advantages are 0. An all-ones mask (or none) is the plain recursion, bit for bit.
     """
+    if mask is not None and not np.all(mask):
+        return _masked_gae(rewards, values, dones, last_values, gamma, lam, mask)
     rewards = np.asarray(rewards, dtype=np.float64)
     values = np.asarray(values, dtype=np.float64)
     notdone = 1.0 - np.asarray(dones, dtype=np.float64)
@@ -47,10 +56,40 @@ def gae(
     return adv, adv + values
 
 
-def standardise(x: np.ndarray, eps: float = 1e-5) -> np.ndarray:
-    """(x − mean) / (std + eps) over all entries (MAPPO's advantage normalisation)."""
+def _masked_gae(rewards, values, dones, last_values, gamma, lam, mask):
+    rewards = np.asarray(rewards, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    real = np.broadcast_to(np.asarray(mask) > 0, rewards.shape)
+    if np.any(rewards[~real] != 0):
+        raise ValueError("a padded (masked) step carries a reward; padded steps must be no-ops with reward 0")
+    notdone = 1.0 - np.asarray(dones, dtype=np.float64)
+    T = rewards.shape[0]
+    adv = np.zeros_like(rewards)
+    running = np.zeros(rewards.shape[1:])
+    next_value = np.asarray(last_values, dtype=np.float64) * np.ones(rewards.shape[1:])
+    for t in range(T - 1, -1, -1):
+        delta = rewards[t] + gamma * next_value * notdone[t] - values[t]
+        step = delta + gamma * lam * notdone[t] * running
+        adv[t] = np.where(real[t], step, 0.0)
+        # a padded step passes (discounted) what lies after it to the real step before it
+        running = np.where(real[t], step, gamma * notdone[t] * running)
+        next_value = np.where(real[t], values[t], gamma * notdone[t] * next_value)
+    return adv, adv + values
+
+
+def standardise(x: np.ndarray, eps: float = 1e-5, mask: np.ndarray | None = None) -> np.ndarray:
+    """(x − mean) / (std + eps) over all entries (MAPPO's advantage normalisation).
+
+    With a 0/1 `mask` the mean and std are those of the real (mask 1) entries only and the
+    masked entries come out 0; an all-ones mask gives exactly the unmasked result."""
     x = np.asarray(x, dtype=np.float64)
-    return (x - x.mean()) / (x.std() + eps)
+    if mask is None or np.all(mask):
+        return (x - x.mean()) / (x.std() + eps)
+    real = np.broadcast_to(np.asarray(mask) > 0, x.shape)
+    if not real.any():
+        return np.zeros_like(x)
+    vals = x[real]
+    return np.where(real, (x - vals.mean()) / (vals.std() + eps), 0.0)
 
 
 # -- value normalisation ------------------------------------------------------------------------

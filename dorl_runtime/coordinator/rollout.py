@@ -37,6 +37,9 @@ class Rollout:
     actor_h: np.ndarray  # (T, layers, E·U, hidden) float32
     critic_h: np.ndarray  # (T, layers, E·U, hidden) float32
     episodes: list[dict[str, Any]] = field(default_factory=list)  # per env: metrics, start
+    # (T, E, U) float32, 1 = a real step, 0 = a no-op padded one (VecStep.valid); None: all real
+    mask: np.ndarray | None = None
+    segmented: Any = None  # the bptt kernel's view of `obs` (bptt.SegmentedObs), built once per rollout
 
     @property
     def steps(self) -> int:
@@ -70,7 +73,7 @@ def collect(
     E, U = obs.shape[0], env.n_agents
     ha = actor.initial_state(E * U)
     hc = critic.initial_state(E * U) if critic is not None else None
-    rec: dict[str, list] = {k: [] for k in ("obs", "actions", "logp", "values", "rewards", "dones", "ah", "ch")}
+    rec: dict[str, list] = {k: [] for k in ("obs", "actions", "logp", "values", "rewards", "dones", "ah", "ch", "valid")}
     episodes: list[dict[str, Any]] = [{} for _ in range(E)]
     for t in range(env.horizon):
         t0 = time.perf_counter()
@@ -97,6 +100,8 @@ def collect(
         rec["logp"].append(np.take_along_axis(logp_all, actions[..., None], -1)[..., 0])
         rec["rewards"].append(res.rewards)
         rec["dones"].append(res.dones)
+        if res.valid is not None:
+            rec["valid"].append(np.broadcast_to(np.asarray(res.valid, dtype=bool).reshape(E, -1), (E, U)))
         for e, info in enumerate(res.infos):
             if "episode" in info:
                 episodes[e] = info
@@ -121,4 +126,5 @@ def collect(
         actor_h=np.stack(rec["ah"]),
         critic_h=np.stack(rec["ch"]) if rec["ch"] else np.zeros_like(np.stack(rec["ah"])),
         episodes=episodes,
+        mask=np.stack(rec["valid"]).astype(np.float32) if rec["valid"] else None,
     )

@@ -119,7 +119,8 @@ class Trainer:
         self.env, self.cfg, self.evaluator = env, cfg, evaluator
         self.out = Path(out_dir) if out_dir is not None else None
         self.meta = dict(meta or {})
-        self.learner = PPOLearner(cfg, env.obs_dim, env.n_agents, env.n_actions)
+        self.learner = PPOLearner(cfg, env.obs_dim, env.n_agents, env.n_actions,
+                                  int(getattr(env, "obs_static_dims", 0)))
         self.episode = 0
         self.update_index = 0
         self.timings: dict[str, float] = {}
@@ -282,8 +283,13 @@ class Trainer:
         n = min(cfg.envs, self.env.num_envs, cfg.episodes - self.episode)
         seeds = [episode_seed(cfg.seed, self.episode + i) for i in range(n)]
         t0 = time.perf_counter()
-        ro = collect(self.env, self.learner.actor, self.learner.critic, seeds,
+        after = self.learner.critic_after_rollout()
+        ro = collect(self.env, self.learner.actor, None if after else self.learner.critic, seeds,
                      np.random.default_rng([cfg.seed, self.update_index, 1]), self.timings)
+        if after:
+            tc = time.perf_counter()
+            self.learner.fill_values(ro)
+            self.timings["critic"] = self.timings.get("critic", 0.0) + time.perf_counter() - tc
         t1 = time.perf_counter()
         stats = self.learner.update(ro, np.random.default_rng([cfg.seed, self.update_index, 2]))
         t2 = time.perf_counter()

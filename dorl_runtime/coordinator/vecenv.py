@@ -37,6 +37,9 @@ class VecStep:
     rewards: np.ndarray  # (E, U) float64
     dones: np.ndarray  # (E,) bool: the episode ended with this step
     infos: list[dict[str, Any]] = field(default_factory=list)  # per env; "episode" metrics at the end
+    # (E,) or (E, U) bool: the step counted (False: a no-op padded step whose actions were ignored
+    # and whose reward is 0, masked out of the PPO losses); None: every step counts
+    valid: np.ndarray | None = None
 
 
 @runtime_checkable

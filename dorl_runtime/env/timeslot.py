@@ -21,7 +21,9 @@ from dorl_runtime.env.world import Execution, PeriodOutcome, World
 
 class TimeslotWorld:
     def __init__(self, cfg: ScenarioConfig, values: np.ndarray) -> None:
-        self.world = World(cfg, values, selector=None)
+        # no plan book: the trajectories are flown as plans through execute(); the world's
+        # generator draws after the episode's start, so skipping them changes nothing here
+        self.world = World(cfg, values, selector=None, generate_plans=False)
         g = self.world.grid
         self.U, self.N, self.S = self.world.U, self.world.N, self.world.S
         pm = self.world.power

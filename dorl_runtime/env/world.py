@@ -78,7 +78,10 @@ class World:
         values: np.ndarray,
         selector: PlanSelector | None = None,
         random_destinations: bool = False,
+        generate_plans: bool = True,
     ) -> None:
+        """generate_plans=False: no plan book (the MAPPO timeslot world flies its own
+        trajectories through `execute`); `step` then needs one and refuses."""
         values = np.asarray(values)
         if values.ndim != 3:
             raise WorldError(f"testbed values must be periods × cells × slots, got shape {values.shape}")
@@ -95,6 +98,8 @@ class World:
         self.generator = PlanGenerator(cfg, self.grid)
         self.selector = selector
         self.random_destinations = random_destinations
+        self.generate_plans = generate_plans
+        self.book = None
         lo, hi = split_bounds(T_all, cfg.train_fraction, "train")
         self.coef = fit_ols(values[lo:hi], PREDICTION_LAGS)
         self.lo, self.hi = split_bounds(T_all, cfg.train_fraction, cfg.split)
@@ -122,7 +127,11 @@ class World:
         self.last_own = np.zeros((self.U, self.N))
         self.last_aggregate = np.zeros(self.N)
         self.battery_left = np.ones(self.U)
-        self.book = self.generator.generate(self.stations, self.rng, self.random_destinations)
+        self._next_book()
+
+    def _next_book(self) -> None:
+        if self.generate_plans:
+            self.book = self.generator.generate(self.stations, self.rng, self.random_destinations)
 
     @property
     def period(self) -> int:
@@ -141,8 +150,8 @@ class World:
         acts = np.asarray(actions, dtype=np.int64)
         if acts.shape != (self.U,) or acts.min(initial=0) < 0 or acts.max(initial=0) >= N_ACTIONS:
             raise ValueError(f"need one direction in 0..{N_ACTIONS - 1} per drone ({self.U}), got {actions!r}")
-        if self.selector is None:
-            raise WorldError("this world has no plan selector; pass one, or use execute()")
+        if self.selector is None or self.book is None:
+            raise WorldError("this world has no plan selector or no plans; pass one, or use execute()")
         cands = self.book.candidate_groups(acts)
         result: SelectionResult = self.selector.select(
             cands, self.target.ravel().astype(np.float64), seed=int(self.rng.integers(2**31))
@@ -188,7 +197,7 @@ class World:
         self.battery_left = 1.0 - energy
         self.t += 1
         if not self.done:
-            self.book = self.generator.generate(self.stations, self.rng, self.random_destinations)
+            self._next_book()
         return outcome
 
     # -- observations (SPEC §4) --------------------------------------------------------------
