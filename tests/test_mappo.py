@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.coordinator.mappo import TimeslotVecEnv
@@ -55,3 +56,77 @@ def test_mappo_trains_two_updates_and_evaluates_end_to_end(tmp_path):
     # a do-rl policy is refused with a clear error
     bad = dorl("evaluate", "--method", "do-rl", "--checkpoint", str(out), "--seeds", "1", *TINY, check=False)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
+
+
+def test_padded_steps_are_flagged_invalid_and_carry_no_reward(values):
+    cfg = ScenarioConfig(drones=4, periods=3)
+    env = TimeslotVecEnv(cfg, values, 2)
+    assert env.obs_static_dims == env._slots[0].world.world.obs_dim  # the period observation leads
+    env.reset([5, 6])
+    rng = np.random.default_rng(1)
+    valid, rewards = [], []
+    for _ in range(env.horizon):
+        res = env.step(rng.integers(0, 9, (2, 4)))
+        valid.append(res.valid)
+        rewards.append(res.rewards)
+    valid, rewards = np.array(valid), np.array(rewards)
+    assert [int((~valid[:, e]).sum()) for e in range(2)] == [i["padded_steps"] for i in env.last_infos]
+    assert (~valid).any() and np.all(rewards[~valid] == 0)
+
+
+def test_the_timeslot_world_flies_the_same_episodes_without_a_plan_book(values):
+    # MAPPO's world skips DO-RL's plan generation; its draws came after the episode start, so
+    # nothing a MAPPO episode sees changes
+    from dorl_runtime.env.timeslot import TimeslotWorld
+    from dorl_runtime.env.world import World
+
+    cfg = ScenarioConfig(drones=4, periods=2)
+    lean, full = TimeslotWorld(cfg, values), TimeslotWorld(cfg, values)
+    full.world = World(cfg, values, selector=None)
+    assert lean.world.book is None
+    rng = np.random.default_rng(2)
+    for w in (lean, full):
+        w.reset(seed=11)
+    assert full.world.book is not None and lean.world.start == full.world.start
+    while not lean.done:
+        acts = rng.integers(0, 9, 4)
+        (r1, o1), (r2, o2) = lean.step(acts), full.step(acts)
+        assert np.array_equal(r1, r2) and np.array_equal(lean.observations(), full.observations())
+        assert (o1 is None) == (o2 is None) and (o1 is None or o1.metrics == o2.metrics)
+    assert full.done
+
+
+def test_mappo_trains_with_the_bptt_kernel_and_resumes_bit_for_bit(values, tmp_path):
+    from dorl_runtime.coordinator.learner_config import LearnerConfig
+    from dorl_runtime.coordinator.mappo import build_mappo_trainer
+    from dorl_runtime.coordinator.trainer import TIMING_COLUMNS
+
+    scen = ScenarioConfig(drones=3, periods=2)
+    learn = LearnerConfig(episodes=6, envs=2, workers=0, hidden=8, epochs=1, minibatch=30, eval_interval=0,
+                          checkpoint_interval=2, seed=5)
+
+    def train(out, learner=learn, resume=False):
+        trainer = build_mappo_trainer(scen, learner, values, out, resume=resume, tensorboard=False)
+        try:
+            assert trainer.learner.kernel == "bptt" and trainer.cfg.recurrent_kernel == "bptt"
+            trainer.train()
+            return trainer.learner.state_dict()
+        finally:
+            trainer.close()
+
+    def rows(out):
+        import csv
+
+        with (out / "train.csv").open(newline="") as f:
+            return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in csv.DictReader(f)]
+
+    full = train(tmp_path / "full")
+    part = tmp_path / "part"
+    train(part, learn.model_copy(update={"episodes": 4}))
+    # a resume may change the update threads (speed only) and collects the prefetched rollout again
+    resumed = train(part, learn.model_copy(update={"update_threads": 1}), resume=True)
+    for net in ("actor", "critic"):
+        for k in full[net]:
+            assert torch.equal(full[net][k], resumed[net][k]), f"{net}.{k}"
+    assert full["value_norm"] == resumed["value_norm"]
+    assert rows(part) == rows(tmp_path / "full")

@@ -77,3 +77,36 @@ def test_entropy_matches_the_loop_and_is_maximal_for_uniform_logits():
         ref.append(-(p * np.log(p)).sum())
     assert ent == pytest.approx(np.mean(ref), rel=1e-6)
     assert float(categorical_entropy(logits[:1])) == pytest.approx(math.log(9), rel=1e-6)
+
+
+def _loss_inputs(n=60, seed=4):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(n, 9, generator=g), torch.randn(n, generator=g) * 0.3, torch.randn(n, generator=g),
+            torch.randn(n, generator=g), torch.randn(n, generator=g), torch.randn(n, generator=g))
+
+
+def test_an_all_ones_mask_gives_exactly_the_unmasked_losses():
+    logits, old_logp, adv, v, old_v, tgt = _loss_inputs()
+    logp = torch.log_softmax(logits, -1)[:, 0]
+    ones = torch.ones(len(adv))
+    assert torch.equal(clipped_surrogate_loss(logp, old_logp, adv, 0.2, ones)[0],
+                       clipped_surrogate_loss(logp, old_logp, adv, 0.2)[0])
+    assert torch.equal(value_loss(v, old_v, tgt, 0.2, 10.0, True, ones), value_loss(v, old_v, tgt, 0.2, 10.0, True))
+    assert torch.equal(categorical_entropy(logits, ones), categorical_entropy(logits))
+
+
+def test_masked_steps_get_no_gradient_and_do_not_change_the_losses():
+    logits, old_logp, adv, v, old_v, tgt = _loss_inputs()
+    mask = (torch.arange(len(adv)) % 3 != 0).float()
+    logits.requires_grad_(True)
+    v.requires_grad_(True)
+    logp = torch.log_softmax(logits, -1)[:, 0]
+    total = (clipped_surrogate_loss(logp, old_logp, adv, 0.2, mask)[0] + value_loss(v, old_v, tgt, 0.2, 10.0, True, mask)
+             - 0.01 * categorical_entropy(logits, mask))
+    total.backward()
+    assert torch.all(logits.grad[mask == 0] == 0) and torch.all(v.grad[mask == 0] == 0)
+    # the same losses as on the real steps alone
+    keep = mask > 0
+    alone = (clipped_surrogate_loss(logp[keep], old_logp[keep], adv[keep], 0.2)[0]
+             + value_loss(v[keep], old_v[keep], tgt[keep], 0.2, 10.0, True) - 0.01 * categorical_entropy(logits[keep]))
+    assert float(total.detach()) == pytest.approx(float(alone.detach()), rel=1e-6)

@@ -18,6 +18,8 @@ time and a per-segment input projection; MAPPO's, about twice as fast on its 240
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -35,6 +37,7 @@ from dorl_runtime.coordinator.ppo import (
     categorical_entropy,
     clipped_surrogate_loss,
     gae,
+    masked_mean,
     standardise,
     value_loss,
 )
@@ -43,6 +46,11 @@ from dorl_runtime.coordinator.rollout import Rollout
 
 def chunk_starts(T: int, length: int) -> np.ndarray:
     return np.arange(0, T, min(length, T))
+
+
+def n_minibatches(E: int, T: int, cfg: LearnerConfig) -> int:
+    """max(1, round(E·T / H)) minibatches, at most one per chunk (as the torch kernel splits)."""
+    return int(min(E * len(chunk_starts(T, cfg.chunk_length)), max(1, round(E * T / cfg.minibatch))))
 
 
 def _one_thread(fn):
@@ -62,8 +70,8 @@ class _Packed:
     pt: torch.Tensor  # (Lp, N) time, env, agent of each packed row step
     pe: torch.Tensor
     pu: torch.Tensor
-    jt: torch.Tensor  # (Lp, B) the swarm steps (for the critic's joint part)
-    je: torch.Tensor
+    rows: bptt.Rows  # the packed agent steps' inputs (actor, critic's own part)
+    jrows: bptt.Rows  # the chunks' swarm steps (Lp, B) (critic's joint part)
     col: torch.Tensor  # (N,) each packed row's chunk column
     mask: torch.Tensor  # (Lp, N)
     ha0: torch.Tensor  # (layers, N, H) hidden states at the chunk starts
@@ -116,13 +124,22 @@ class PPOLearner:
     def fill_values(self, ro: Rollout) -> None:
         """The critic's values and hidden states of a rollout collected without the critic."""
         so = bptt.SegmentedObs.build(ro.obs, self.obs_static_dims, self.critic.agent_ids, NORM_EPS)
-        ro.values, ro.critic_h = bptt.critic_values(self.critic, so, self.obs_static_dims)
+        ro.values, ro.critic_h = bptt.critic_values(self.critic, so, self.obs_static_dims, self.cfg.chunk_length)
         ro.values = ro.values.astype(np.float32)
         ro.segmented = so
 
-    def update(self, ro: Rollout, rng: np.random.Generator) -> dict[str, float]:
+    def update(self, ro: Rollout, rng: np.random.Generator,
+               overlap: Callable[[], None] | None = None) -> dict[str, float]:
+        """One PPO update. `overlap`, if given, runs in this thread once the actor is updated: with
+        the bptt kernel while the critic's steps still run in theirs, otherwise after them."""
         if self.kernel == "bptt":
-            return self._update_bptt(ro, rng)
+            return self._update_bptt(ro, rng, overlap)
+        stats = self._update_torch(ro, rng)
+        if overlap is not None:
+            overlap()
+        return stats
+
+    def _update_torch(self, ro: Rollout, rng: np.random.Generator) -> dict[str, float]:
         cfg = self.cfg
         T, E, U = ro.rewards.shape
         adv, returns = self.advantages(ro)
@@ -195,7 +212,8 @@ class PPOLearner:
         out["value_norm_mean"], out["value_norm_std"] = mean, std
         return out
 
-    def _update_bptt(self, ro: Rollout, rng: np.random.Generator) -> dict[str, float]:
+    def _update_bptt(self, ro: Rollout, rng: np.random.Generator,
+                     overlap: Callable[[], None] | None = None) -> dict[str, float]:
         """The same update as the torch kernel (same chunks, minibatches, losses and order of
         optimiser steps) through `bptt.py`: packed chunks, hand-written BPTT, segmented input.
 
@@ -214,7 +232,7 @@ class PPOLearner:
         so = ro.segmented
         if so is None:
             so = bptt.SegmentedObs.build(ro.obs, Ds, self.actor.agent_ids, NORM_EPS)
-        batches = list(self._packed_minibatches(ro, rng))
+        batches = list(self._packed_minibatches(ro, so, rng))
         t_act = torch.from_numpy(ro.actions)
         t_logp = torch.from_numpy(ro.logp)
         t_val = torch.from_numpy(ro.values)
@@ -222,32 +240,32 @@ class PPOLearner:
         H = cfg.hidden
 
         def actor_steps() -> list[dict[str, float]]:
-            out = []
+            t0, out = time.perf_counter(), []
             for b in batches:
-                gi = bptt.actor_gates(self.actor, so, Ds, b.pt, b.pe, b.pu)
+                gi = bptt.actor_gates(self.actor, b.rows, Ds)
                 y = bptt.gru_stack(self.actor.gru, gi, b.ha0, b.counts)[-1]
-                logits = self.actor.head(y)
-                logp_all = torch.log_softmax(logits, dim=-1)
+                logp_all = torch.log_softmax(self.actor.head(y), dim=-1)
                 logp = logp_all.gather(-1, t_act[b.pt, b.pe, b.pu][..., None])[..., 0]
                 pl, pstats = clipped_surrogate_loss(logp, t_logp[b.pt, b.pe, b.pu], t_adv[b.pt, b.pe, b.pu],
                                                     cfg.clip, b.mask)
-                ent = categorical_entropy(logits, b.mask)
+                ent = masked_mean(-(logp_all.exp() * logp_all).sum(-1), b.mask)  # = categorical_entropy(logits)
                 self.actor_opt.zero_grad()
                 (pl - cfg.entropy_coef * ent).backward()
                 agn = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
                 self.actor_opt.step()
                 out.append({"policy_loss": pl.item(), "entropy": ent.item(), "actor_grad_norm": float(agn), **pstats})
+            seconds["actor_s"] = time.perf_counter() - t0
             return out
 
         def critic_steps() -> list[dict[str, float]]:
-            out = []
+            t0, out = time.perf_counter(), []
             gc = self.critic.gru
             for b in batches:
                 ret = returns[b.tt, b.ee]
                 self.norm = self.norm.update(ret[b.m > 0])  # MAPPO updates ValueNorm per minibatch
                 target = torch.from_numpy(np.asarray(self.norm.normalize(ret.reshape(len(b.tt), -1)[:, b.perm]),
                                                      dtype=np.float32))
-                x = bptt.critic_inputs(self.critic, so, Ds, b.pt, b.pe, b.pu, b.jt, b.je, b.col)
+                x = bptt.critic_inputs(self.critic, b.rows, b.jrows, b.col, Ds)
                 Lp, N = x.shape[:2]
                 gi = torch.addmm(gc.bias_ih_l0, x.reshape(Lp * N, H), gc.weight_ih_l0.t()).reshape(Lp, N, 3 * H)
                 values = self.critic.head(bptt.gru_stack(gc, gi, b.hc0, b.counts)[-1])[..., 0]
@@ -257,33 +275,41 @@ class PPOLearner:
                 cgn = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
                 self.critic_opt.step()
                 out.append({"value_loss": vl.item(), "critic_grad_norm": float(cgn)})
+            seconds["critic_s"] = time.perf_counter() - t0
             return out
+
+        seconds: dict[str, float] = {}
 
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
-            if cfg.torch_threads > 1:
+            if cfg.update_threads > 1:
                 with ThreadPoolExecutor(1) as pool:
                     critic_job = pool.submit(_one_thread, critic_steps)
                     a_stats = actor_steps()
+                    torch.set_num_threads(threads)  # `overlap` runs as it would alone
+                    if overlap is not None:
+                        overlap()
                     c_stats = critic_job.result()
             else:
                 a_stats, c_stats = actor_steps(), critic_steps()
+                torch.set_num_threads(threads)
+                if overlap is not None:
+                    overlap()
         finally:
             torch.set_num_threads(threads)
         acc: dict[str, float] = {}
         for row in (*a_stats, *c_stats):
             for k, v in row.items():
                 acc[k] = acc.get(k, 0.0) + v
-        n = max(len(batches), 1)
-        out = {k: v / n for k, v in acc.items()}
-        out["minibatches"] = float(int(min(len(chunk_starts(T, cfg.chunk_length)) * E,
-                                           max(1, round(E * T / cfg.minibatch)))))
+        out = {k: v / max(len(batches), 1) for k, v in acc.items()}
+        out["minibatches"] = float(n_minibatches(E, T, cfg))
+        out |= seconds  # wall seconds of the actor's and the critic's steps (timings, not logged)
         mean, std = self.norm.stats() if isinstance(self.norm, RunningNorm) else (0.0, 1.0)
         out["value_norm_mean"], out["value_norm_std"] = mean, std
         return out
 
-    def _packed_minibatches(self, ro: Rollout, rng: np.random.Generator):
+    def _packed_minibatches(self, ro: Rollout, so: bptt.SegmentedObs, rng: np.random.Generator):
         """The torch kernel's chunks and minibatch order (same rng draws), each minibatch packed:
         its rows (chunk, agent) sorted by length = last real step + 1, rows without one dropped."""
         cfg = self.cfg
@@ -292,7 +318,7 @@ class PPOLearner:
         starts = chunk_starts(T, cfg.chunk_length)
         L = min(cfg.chunk_length, T)
         chunks = np.array([(e, s) for e in range(E) for s in starts], dtype=np.int64)
-        n_mb = int(min(len(chunks), max(1, round(E * T / cfg.minibatch))))
+        n_mb = n_minibatches(E, T, cfg)
         for _epoch in range(cfg.epochs):
             order = rng.permutation(len(chunks))
             for mb in np.array_split(order, n_mb):
@@ -313,12 +339,15 @@ class PPOLearner:
                 col, uu = perm // U, perm % U  # each packed row's chunk (column) and agent
                 tt, ee, m = tt[:Lp], ee[:Lp], m[:Lp]
                 rows = e[col] * U + uu  # the packed rows' rows in the rollout
+                pt, pe = torch.from_numpy(tt[:, col]), torch.from_numpy(ee[:, col])
+                pu = torch.from_numpy(uu)[None, :].expand(Lp, len(perm))
                 yield _Packed(
                     tt=tt, ee=ee, m=m, perm=perm,
                     counts=[int((length[perm] > t).sum()) for t in range(Lp)],
-                    pt=torch.from_numpy(tt[:, col]), pe=torch.from_numpy(ee[:, col]),
-                    pu=torch.from_numpy(uu)[None, :].expand(Lp, len(perm)),
-                    jt=torch.from_numpy(tt), je=torch.from_numpy(ee), col=torch.from_numpy(col),
+                    pt=pt, pe=pe, pu=pu,
+                    rows=bptt.agent_rows(so, pt, pe, pu),
+                    jrows=bptt.swarm_rows(so, torch.from_numpy(tt), torch.from_numpy(ee)),
+                    col=torch.from_numpy(col),
                     mask=torch.from_numpy(np.ascontiguousarray(m.reshape(Lp, B * U)[:, perm])),
                     ha0=torch.from_numpy(ro.actor_h[s[col], :, rows].transpose(1, 0, 2).copy()),
                     hc0=torch.from_numpy(ro.critic_h[s[col], :, rows].transpose(1, 0, 2).copy()),

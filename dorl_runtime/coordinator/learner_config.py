@@ -117,6 +117,13 @@ class LearnerConfig(BaseModel):
         "300 episodes with 2), but torch's OpenMP threads spin after each policy call and steal the "
         "workers' cores during rollouts: on a loaded 2-core machine training ran 10× slower.",
     )
+    update_threads: int = Field(
+        2, ge=1, le=2,
+        description="Threads of the bptt kernel's update (MAPPO): 2 runs the critic's minibatch steps "
+        "beside the actor's, each thread on one core without OpenMP barriers (update ~1.5× faster "
+        "on 2 cores, no slower on a loaded machine); results do not depend on it. Unused by the "
+        "torch kernel (DO-RL).",
+    )
 
 
 def build_learner_config(data: dict[str, Any], source: str = "<dict>") -> LearnerConfig:

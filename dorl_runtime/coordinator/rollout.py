@@ -124,7 +124,7 @@ def collect(
         rewards=np.stack(rec["rewards"]),
         dones=np.stack(rec["dones"]),
         actor_h=np.stack(rec["ah"]),
-        critic_h=np.stack(rec["ch"]) if rec["ch"] else np.zeros_like(np.stack(rec["ah"])),
+        critic_h=np.stack(rec["ch"]) if rec["ch"] else np.zeros((T, *ha.shape), dtype=np.float32),
         episodes=episodes,
         mask=np.stack(rec["valid"]).astype(np.float32) if rec["valid"] else None,
     )

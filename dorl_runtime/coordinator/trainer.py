@@ -45,7 +45,8 @@ POLICY_FILE = "policy.npz"
 
 # Fields that change how a run is watched or how fast it goes, never what it learns: a resume
 # may change them. Everything else must match the checkpoint.
-RESUMABLE_CHANGES = frozenset({"episodes", "workers", "eval_interval", "eval_episodes", "checkpoint_interval"})
+RESUMABLE_CHANGES = frozenset({"episodes", "workers", "eval_interval", "eval_episodes", "checkpoint_interval",
+                               "update_threads"})
 
 STAT_COLUMNS = (
     "policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac",
@@ -130,6 +131,7 @@ class Trainer:
         self._tb = None
         self._last_eval_episode: int | None = None
         self.closers: list[Callable[[], None]] = []  # extra resources to release with the trainer
+        self._prefetched: tuple[tuple[int, int], Any, float] | None = None  # the next update's rollout
 
     # -- resume ----------------------------------------------------------------------------------
 
@@ -277,33 +279,64 @@ class Trainer:
         """Stop after the current update, with a checkpoint (the first Ctrl-C of `dorl train`)."""
         self._stop = True
 
+    def _rollout(self, episode: int, update: int) -> tuple[Any, float]:
+        """The rollout of update number `update` (its episodes start at `episode`) and its wall
+        seconds. With the bptt kernel the critic's values are added later (`fill_values`)."""
+        cfg = self.cfg
+        n = min(cfg.envs, self.env.num_envs, cfg.episodes - episode)
+        seeds = [episode_seed(cfg.seed, episode + i) for i in range(n)]
+        t0 = time.perf_counter()
+        critic = None if self.learner.critic_after_rollout() else self.learner.critic
+        ro = collect(self.env, self.learner.actor, critic, seeds, np.random.default_rng([cfg.seed, update, 1]),
+                     self.timings)
+        return ro, time.perf_counter() - t0
+
     def iterate(self) -> dict[str, Any]:
-        """One rollout + one update; returns the logged row."""
+        """One rollout + one update; returns the logged row.
+
+        With the bptt kernel the next update's rollout needs only this update's actor, so it is
+        collected while the critic's minibatch steps still run in their thread (`overlap`) and
+        kept for the next call. It is a pure function of the actor, the episode seeds and
+        (seed, update index), so this changes no result; a stop or a resume collects it again."""
         cfg = self.cfg
         n = min(cfg.envs, self.env.num_envs, cfg.episodes - self.episode)
-        seeds = [episode_seed(cfg.seed, self.episode + i) for i in range(n)]
+        here = (self.episode, self.update_index)
+        if self._prefetched is not None and self._prefetched[0] == here:
+            _, ro, rollout_s = self._prefetched
+        else:
+            ro, rollout_s = self._rollout(*here)
+        self._prefetched = None
         t0 = time.perf_counter()
-        after = self.learner.critic_after_rollout()
-        ro = collect(self.env, self.learner.actor, None if after else self.learner.critic, seeds,
-                     np.random.default_rng([cfg.seed, self.update_index, 1]), self.timings)
-        if after:
-            tc = time.perf_counter()
+        overlap = None
+        if self.learner.critic_after_rollout():
             self.learner.fill_values(ro)
-            self.timings["critic"] = self.timings.get("critic", 0.0) + time.perf_counter() - tc
+            self.timings["critic"] = self.timings.get("critic", 0.0) + time.perf_counter() - t0
+            after = (self.episode + n, self.update_index + 1)
+
+            def overlap() -> None:
+                if after[0] < cfg.episodes and not self._stop:
+                    nxt, seconds = self._rollout(*after)
+                    self._prefetched = (after, nxt, seconds)
+
         t1 = time.perf_counter()
-        stats = self.learner.update(ro, np.random.default_rng([cfg.seed, self.update_index, 2]))
+        rollout_s += t1 - t0
+        stats = self.learner.update(ro, np.random.default_rng([cfg.seed, self.update_index, 2]), overlap)
         t2 = time.perf_counter()
+        update_s = t2 - t1 - (self._prefetched[2] if self._prefetched is not None else 0.0)
         self.episode += n
         self.update_index += 1
-        self.timings["rollout_s"] = self.timings.get("rollout_s", 0.0) + t1 - t0
-        self.timings["update_s"] = self.timings.get("update_s", 0.0) + t2 - t1
+        self.timings["rollout_s"] = self.timings.get("rollout_s", 0.0) + rollout_s
+        self.timings["update_s"] = self.timings.get("update_s", 0.0) + update_s
+        for k in ("actor_s", "critic_s"):  # the bptt kernel's two threads
+            if k in stats:
+                self.timings[k] = self.timings.get(k, 0.0) + stats[k]
         row: dict[str, Any] = {"episode": self.episode, "update": self.update_index,
                                "reward": float(ro.episode_returns().mean())}
         eps = [e["episode"] for e in ro.episodes if "episode" in e]
         for m in METRIC_NAMES:
             row[m] = float(np.mean([e[m] for e in eps])) if eps else None
         row |= {k: stats.get(k) for k in STAT_COLUMNS}
-        row |= {"rollout_s": t1 - t0, "update_s": t2 - t1}
+        row |= {"rollout_s": rollout_s, "update_s": update_s}
         return row
 
     def train(self, on_update: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:

@@ -1,0 +1,307 @@
+"""A faster PPO update for long recurrent rollouts (MAPPO's minute steps): the `bptt` kernel.
+
+Same networks, same parameters, same function and gradients as the `torch` kernel (nn.GRU +
+autograd), up to float rounding; three things make it cheaper on a CPU:
+
+* **Hand-written backpropagation through time** (`gru_layer`): the forward pass is ATen's CPU
+  GRU cell step for step (bit for bit the same hidden states as nn.GRU, tested); the backward pass
+  keeps one (n × 3H)·(3H × H) product per step and computes the weight gradient of all steps as
+  one matrix product, instead of autograd's graph of ~20 small nodes per step.
+* **Packed chunks**: rows are sorted by their length (the chunk's last real step + 1), so the
+  steps after a chunk's last real step — MAPPO's no-op padding at a period's end — are not
+  computed at all. Nothing before them depends on them (the GRU is causal), so this is exact.
+* **Segmented input projection**: the first `static` observation columns are constant within a
+  segment of consecutive steps (MAPPO: DO-RL's 199-value period observation, constant over the
+  30 minutes of a period). The layer norm + first projection W·LN(x) is linear in x once the
+  norm's mean and scale are known, W·LN(x) = rstd·(W_γ·x − μ·W_γ·1) + W·β, so W_γ·x splits into a
+  per-segment product (done once per segment instead of once per step) and a small per-step one
+  over the remaining columns; μ and rstd depend only on the data and are computed once per
+  update. The critic's joint projection over all U observations (4 240 columns on the basic map)
+  splits the same way.
+
+The actor's rollout still runs nn.GRU step by step; the critic is evaluated once per rollout over
+whole episodes (`critic_values`) instead of once per step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from dorl_runtime.coordinator.critic import CentralCritic
+from dorl_runtime.coordinator.policy import RecurrentActor
+
+
+# -- one GRU layer with a hand-written backward ------------------------------------------------
+
+
+class _GRULayer(torch.autograd.Function):
+    """gi (L, N, 3H) input gates (W_ih·x + b_ih, precomputed), h0 (N, H) → y (L, N, H).
+
+    counts[t] = rows still running at step t, non-increasing, counts[0] = N: rows are sorted by
+    length and row i runs steps 0..len_i − 1; y is 0 where a row has stopped."""
+
+    @staticmethod
+    def forward(ctx, gi, h0, w_hh, b_hh, counts):
+        L, N, G = gi.shape
+        H = G // 3
+        y = gi.new_empty(L, N, H)
+        rz_all = gi.new_empty(L, N, 2 * H)  # r, z after the sigmoid
+        n_all = gi.new_empty(L, N, H)  # the candidate n after the tanh
+        hn_all = gi.new_empty(L, N, H)  # W_hn·h + b_hn, the part r multiplies
+        wt = w_hh.t()
+        h = h0
+        for t in range(L):
+            n = counts[t]
+            g, rz, nt, ht = gi[t, :n], rz_all[t, :n], n_all[t, :n], y[t, :n]
+            gh = torch.addmm(b_hh, h[:n], wt)
+            # ATen's GRU cell, op for op (the same bits as nn.GRU on the CPU)
+            torch.add(gh[:, : 2 * H], g[:, : 2 * H], out=rz).sigmoid_()
+            hn = hn_all[t, :n].copy_(gh[:, 2 * H :])
+            torch.mul(hn, rz[:, :H], out=nt).add_(g[:, 2 * H :]).tanh_()
+            torch.sub(h[:n], nt, out=ht).mul_(rz[:, H:]).add_(nt)
+            if n < N:
+                y[t, n:] = 0.0
+            h = ht
+        ctx.save_for_backward(h0, w_hh, y, rz_all, n_all, hn_all)
+        ctx.counts = counts
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):
+        h0, w_hh, y, rz_all, n_all, hn_all = ctx.saved_tensors
+        counts = ctx.counts
+        L, N, H = y.shape
+        dgi = dy.new_empty(L, N, 3 * H)  # d a_r, d a_z, d a_n: also d(W_hh·h + b_hh) but for its n part,
+        dghn = dy.new_empty(L, N, H)  # which is d a_n·r
+        dh = dy.new_zeros(N, H)
+        dy = dy.contiguous()
+        w_rz, w_n = w_hh[: 2 * H], w_hh[2 * H :]
+        need_h0 = ctx.needs_input_grad[1]
+        for t in range(L - 1, -1, -1):
+            n = counts[t]
+            hp = (h0 if t == 0 else y[t - 1])[:n]
+            rz, nt, hn = rz_all[t, :n], n_all[t, :n], hn_all[t, :n]
+            r, z = rz[:, :H], rz[:, H:]
+            dht = dy[t, :n] + dh[:n]
+            dhz = dht * z  # h = n + z·(h_prev − n): d h_prev, direct part
+            dn = dht - dhz  # d n = dh·(1 − z)
+            d_n = torch.addcmul(dn, dn * nt, nt, value=-1.0, out=dgi[t, :n, 2 * H :])  # d a_n = d n·(1 − n²)
+            q = torch.sub(hp, nt).mul_(dht).mul_(z)  # dz·z
+            torch.addcmul(q, q, z, value=-1.0, out=dgi[t, :n, H : 2 * H])  # d a_z = dz·z·(1 − z)
+            q = torch.mul(d_n, hn).mul_(r)  # dr·r
+            torch.addcmul(q, q, r, value=-1.0, out=dgi[t, :n, :H])  # d a_r = dr·r·(1 − r)
+            d_hn = torch.mul(d_n, r, out=dghn[t, :n])
+            if t > 0 or need_h0:
+                torch.addmm(dhz, dgi[t, :n, : 2 * H], w_rz, out=dh[:n]).addmm_(d_hn, w_n)
+            if n < N:
+                dgi[t, n:] = 0.0
+                dghn[t, n:] = 0.0
+        # the weight gradient of all steps at once: dW = Σ_t dgh_tᵀ·h_(t−1)
+        g_rz = dgi.reshape(L * N, 3 * H)[:, : 2 * H]
+        g_n = dghn.reshape(L * N, H)
+        dw_rz, dw_n = g_rz[:N].t().mm(h0), g_n[:N].t().mm(h0)
+        if L > 1:
+            hp_all = y[:-1].reshape((L - 1) * N, H)
+            dw_rz.addmm_(g_rz[N:].t(), hp_all)
+            dw_n.addmm_(g_n[N:].t(), hp_all)
+        db = torch.cat([g_rz.sum(0), g_n.sum(0)])
+        return dgi, (dh if need_h0 else None), torch.cat([dw_rz, dw_n]), db, None
+
+
+def gru_layer(gi: torch.Tensor, h0: torch.Tensor, w_hh: torch.Tensor, b_hh: torch.Tensor,
+              counts: Sequence[int] | None = None) -> torch.Tensor:
+    """One GRU layer over precomputed input gates; `counts` as in `_GRULayer` (None: all rows
+    run all steps)."""
+    L, N, _ = gi.shape
+    c = tuple(int(x) for x in counts) if counts is not None else (N,) * L
+    if len(c) != L or c[0] != N or any(a < b for a, b in zip(c, c[1:])):
+        raise ValueError(f"counts must be non-increasing from N = {N} over {L} steps, got {c}")
+    return _GRULayer.apply(gi, h0, w_hh, b_hh, c)
+
+
+def gru_stack(gru: nn.GRU, gi0: torch.Tensor, h0: torch.Tensor, counts: Sequence[int] | None = None) -> list[torch.Tensor]:
+    """The layers of `gru` from the first layer's input gates gi0 (L, N, 3H) and h0 (layers, N,
+    H); every layer's outputs (L, N, H), the last one first-class (what the head reads)."""
+    L, N, _ = gi0.shape
+    H = gru.hidden_size
+    ys = [gru_layer(gi0, h0[0], gru.weight_hh_l0, gru.bias_hh_l0, counts)]
+    for k in range(1, gru.num_layers):
+        w_ih, b_ih = getattr(gru, f"weight_ih_l{k}"), getattr(gru, f"bias_ih_l{k}")
+        gi = torch.addmm(b_ih, ys[-1].reshape(L * N, H), w_ih.t()).reshape(L, N, 3 * H)
+        ys.append(gru_layer(gi, h0[k], getattr(gru, f"weight_hh_l{k}"), getattr(gru, f"bias_hh_l{k}"), counts))
+    return ys
+
+
+# -- the rollout's observations, split into segments ---------------------------------------------
+
+
+@dataclass
+class SegmentedObs:
+    """A rollout's observations (T, E, U, D) as per-segment static parts + per-step dynamic parts,
+    with the layer-norm statistics each network input needs (computed once per rollout).
+
+    `dyn` ends with −μ (the norm's mean, negated), so that one matrix product gives
+    W_γ·x_dyn − μ·W_γ·1 (`_segmented_linear`)."""
+
+    seg: torch.Tensor  # (T, E, U) int64: segment of each agent step
+    static: torch.Tensor  # (n_seg, Ds) the static columns of each segment
+    dyn: torch.Tensor  # (T, E, U, Dd' + 1): dynamic columns (+ one-hot agent ids when used), −μ
+    rstd: torch.Tensor  # (T, E, U) 1 / sqrt(var + eps) of the agent's input (obs + ids)
+    jseg: torch.Tensor  # (T, E) joint segment of each swarm step
+    jstatic: torch.Tensor  # (n_jseg, U·Ds)
+    jdyn: torch.Tensor  # (T, E, U·Dd + 1) dynamic columns of the joint observation (no ids), −μ
+    jrstd: torch.Tensor  # (T, E)
+
+    @classmethod
+    def build(cls, obs: np.ndarray, static_dims: int, n_ids: int, eps: float) -> "SegmentedObs":
+        T, E, U, D = obs.shape
+        Ds = int(static_dims)
+        x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
+        st = x[..., :Ds]
+        new = torch.ones((T, E, U), dtype=torch.bool)
+        if Ds:
+            new[1:] = (st[1:] != st[:-1]).any(-1)
+        # segment ids in (E, U, T) order, so one agent's segments are consecutive
+        order = new.permute(1, 2, 0)
+        ids = (torch.cumsum(order.reshape(-1), 0) - 1).reshape(E, U, T).permute(2, 0, 1)
+        static = st.permute(1, 2, 0, 3)[order]
+        jnew = new.any(-1)
+        jorder = jnew.t()
+        jids = (torch.cumsum(jorder.reshape(-1), 0) - 1).reshape(E, T).t()
+        jstatic = st.permute(1, 0, 2, 3)[jorder].reshape(int(jorder.sum()), U * Ds)
+        dyn = x[..., Ds:]
+        # layer-norm statistics from per-segment and per-step sums, in float64
+        s64, d64 = static.double(), dyn.double()
+        seg_sum, seg_sq = s64.sum(-1), (s64 * s64).sum(-1)
+        row_sum = seg_sum[ids] + d64.sum(-1)  # (T, E, U) over the D observation columns
+        row_sq = seg_sq[ids] + (d64 * d64).sum(-1)
+        jmu = row_sum.sum(-1) / (U * D)
+        jvar = (row_sq.sum(-1) / (U * D) - jmu * jmu).clamp(min=0.0)
+        if n_ids:  # the one-hot id adds a 1 to the sum and to the sum of squares
+            ids_1h = torch.eye(n_ids)[:U].expand(T, E, U, n_ids)
+            dyn = torch.cat([dyn, ids_1h], -1)
+        mu = (row_sum + (1.0 if n_ids else 0.0)) / (D + n_ids)
+        var = ((row_sq + (1.0 if n_ids else 0.0)) / (D + n_ids) - mu * mu).clamp(min=0.0)
+        return cls(
+            seg=ids.contiguous(), static=static.contiguous(),
+            dyn=torch.cat([dyn, -mu.float()[..., None]], -1), rstd=torch.rsqrt(var + eps).float(),
+            jseg=jids.contiguous(), jstatic=jstatic.contiguous(),
+            jdyn=torch.cat([x[..., Ds:].reshape(T, E, -1), -jmu.float()[..., None]], -1),
+            jrstd=torch.rsqrt(jvar + eps).float(),
+        )
+
+
+@dataclass
+class Rows:
+    """The inputs of some rows (agent steps or swarm steps) of a `SegmentedObs`, gathered once
+    and shared by the networks that read them."""
+
+    shape: tuple[int, ...]
+    static: torch.Tensor  # (n_used, Ds) the static parts of the segments these rows use
+    inv: torch.Tensor  # (rows,) index into `static` of each row
+    dyn: torch.Tensor  # (rows, Dd' + 1) dynamic columns and −μ
+    rstd: torch.Tensor  # (*shape,)
+
+
+def _rows(seg, static, dyn, rstd, idx) -> Rows:
+    s = seg[idx]
+    used, inv = torch.unique(s, return_inverse=True)
+    d = dyn[idx]
+    return Rows(tuple(s.shape), static[used], inv.reshape(-1), d.reshape(-1, d.shape[-1]), rstd[idx])
+
+
+def agent_rows(so: SegmentedObs, tt, ee, uu) -> Rows:
+    """The agent steps (tt, ee, uu), index tensors of one shape."""
+    return _rows(so.seg, so.static, so.dyn, so.rstd, (tt, ee, uu))
+
+
+def swarm_rows(so: SegmentedObs, tt, ee) -> Rows:
+    """The swarm steps (tt, ee): the joint observations."""
+    return _rows(so.jseg, so.jstatic, so.jdyn, so.jrstd, (tt, ee))
+
+
+def _segmented_linear(weight, bias, norm, Ds, rows: Rows):
+    """W·LN(x) + b (W·x + b without a norm) of `rows`: (*rows.shape, out).
+
+    With W_γ = W·diag(γ): W·LN(x) = rstd·(W_γ·x − μ·W_γ·1) + W·β, and W_γ·x = W_γ,static·x_static
+    (one product per segment) + W_γ,dyn·x_dyn; the −μ column of rows.dyn meets the W_γ·1 column."""
+    out_dim = weight.shape[0]
+    if norm is not None:
+        wg = weight * norm.weight
+        shift = torch.mv(weight, norm.bias)
+        if bias is not None:
+            shift = shift + bias
+        w_dyn = torch.cat([wg[:, Ds:], wg.sum(1, keepdim=True)], 1)
+    else:
+        wg, shift = weight, bias
+        w_dyn = torch.cat([wg[:, Ds:], torch.zeros_like(wg[:, :1])], 1)
+    if Ds:
+        base = torch.index_select(rows.static @ wg[:, :Ds].t(), 0, rows.inv)
+        raw = torch.addmm(base, rows.dyn, w_dyn.t())
+    else:
+        raw = rows.dyn @ w_dyn.t()
+    raw = raw.reshape(*rows.shape, out_dim)
+    if norm is not None:
+        return torch.addcmul(shift, rows.rstd[..., None], raw)
+    return raw if shift is None else raw + shift
+
+
+def actor_gates(actor: RecurrentActor, rows: Rows, Ds: int) -> torch.Tensor:
+    """The actor's first-layer input gates W_ih·LN(x) + b_ih of agent `rows`: (*shape, 3H)."""
+    g = actor.gru
+    return _segmented_linear(g.weight_ih_l0, g.bias_ih_l0, actor.norm, Ds, rows)
+
+
+def critic_inputs(critic: CentralCritic, rows: Rows, jrows: Rows, col: torch.Tensor, Ds: int) -> torch.Tensor:
+    """tanh(W_own·LN(o_u) + W_joint·LN([o_1 … o_U])) — what CentralCritic.forward feeds its GRU —
+    for agent `rows` (L, N); the joint part is computed once per swarm step of `jrows` (L, B),
+    and row i belongs to swarm-step column col[i]. (L, N, H)."""
+    own = _segmented_linear(critic.own.weight, critic.own.bias, critic.own_norm, Ds, rows)
+    U, D = critic.n_agents, critic.obs_dim
+    H = critic.joint.weight.shape[0]
+    w = critic.joint.weight.reshape(H, U, D)
+    # the joint projection with its columns regrouped as [all static parts | all dynamic parts]
+    wj = torch.cat([w[:, :, :Ds].reshape(H, U * Ds), w[:, :, Ds:].reshape(H, U * (D - Ds))], 1)
+    jn = critic.joint_norm
+    if jn is not None:
+        gamma, beta = jn.weight.reshape(U, D), jn.bias.reshape(U, D)
+        jn = _Affine(torch.cat([gamma[:, :Ds].reshape(-1), gamma[:, Ds:].reshape(-1)]),
+                     torch.cat([beta[:, :Ds].reshape(-1), beta[:, Ds:].reshape(-1)]))
+    joint = _segmented_linear(wj, None, jn, U * Ds, jrows)
+    return torch.tanh(own + torch.index_select(joint, 1, col))
+
+
+@dataclass
+class _Affine:
+    weight: torch.Tensor
+    bias: torch.Tensor
+
+
+# -- the critic over whole rollouts ---------------------------------------------------------------
+
+
+@torch.no_grad()
+def critic_values(critic: CentralCritic, so: SegmentedObs, Ds: int, chunk_length: int) -> tuple[np.ndarray, np.ndarray]:
+    """The critic over whole episodes from a zero state: values (T, E, U), and the hidden states
+    (T, layers, E·U, H) before each chunk start t = 0, L, 2L, … (the rest left 0: training reads
+    only those) — what the rollout would have recorded stepping the critic itself. nn.GRU runs
+    chunk by chunk (its loop is C++; no per-step Python)."""
+    T, E, U = so.seg.shape
+    col = torch.arange(E).repeat_interleave(U)
+    tt = torch.arange(T)[:, None].expand(T, E * U)
+    x = critic_inputs(critic, agent_rows(so, tt, col[None].expand(T, E * U), torch.arange(U).repeat(E)[None].expand(T, E * U)),
+                      swarm_rows(so, tt[:, ::U], torch.arange(E)[None].expand(T, E)), col, Ds)
+    h = critic.initial_state(E * U)
+    states = torch.zeros(T, critic.layers, E * U, critic.hidden)
+    ys = []
+    for s0 in range(0, T, max(1, min(chunk_length, T))):
+        states[s0] = h
+        y, h = critic.gru(x[s0 : s0 + chunk_length], h)
+        ys.append(y)
+    values = critic.head(torch.cat(ys)).reshape(T, E, U)
+    return values.numpy(), states.numpy()
