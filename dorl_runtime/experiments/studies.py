@@ -233,8 +233,8 @@ def _episodes_of(path: Path) -> str:
 
 
 def train_policy(method: str, cfg, values, run: Path, episodes: int, selector: str = "auto") -> dict[str, Any]:
-    """Train `method` for `episodes` with the learner's defaults (MAPPO: minibatch 480, as the
-    shipped run) and the trainer of `dorl train`; the run folder gets train.csv, policy.npz."""
+    """Train `method` for `episodes` with the learner's defaults (MAPPO: minibatch 1920, one
+    per epoch, as the shipped run) and the trainer of `dorl train`; the run folder gets train.csv, policy.npz."""
     import dorl_runtime.coordinator.mappo  # noqa: F401  (registers mappo)
     from dorl_runtime.coordinator.learner_config import build_learner_config
     from dorl_runtime.coordinator.methods import TRAIN_METHODS
@@ -242,7 +242,7 @@ def train_policy(method: str, cfg, values, run: Path, episodes: int, selector: s
     fields: dict[str, Any] = {"episodes": episodes, "eval_interval": 0, "workers": 0,
                               "checkpoint_interval": max(episodes, 1)}
     if method == "mappo":
-        fields["minibatch"] = 480
+        fields["minibatch"] = 1920
     learner = build_learner_config(fields, "experiment")
     cfg = cfg.model_copy(update={"split": "train"})
     t0 = time.perf_counter()
