@@ -25,7 +25,7 @@ import numpy as np
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.energy import PowerModel
 from dorl_runtime.env.grid import N_ACTIONS, Grid
-from dorl_runtime.env.selection import CandidatePlans
+from dorl_runtime.env.selection import CandidatePlans, pad_ragged
 
 
 class PlanGenerationError(ValueError):
@@ -77,12 +77,8 @@ class PlanBook:
         L, dim = self.per_group, self.cells * self.slots
         plans = ((us * N_ACTIONS + acts)[:, None] * L + np.arange(L)[None, :]).ravel()
         starts, lengths = self.offsets[plans], self.offsets[plans + 1] - self.offsets[plans]
-        padded = np.full((len(plans), max(1, int(lengths.max(initial=0)))), dim, dtype=np.int64)
-        rows = np.repeat(np.arange(len(plans)), lengths)
-        first = np.cumsum(lengths) - lengths
-        cols = np.arange(int(lengths.sum())) - np.repeat(first, lengths)
-        padded[rows, cols] = self.ones[np.repeat(starts, lengths) + cols]
-        padded.sort(axis=1)
+        within = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+        padded = pad_ragged(self.ones[np.repeat(starts, lengths) + within], lengths, dim)
         cost = self.cost[plans]
         return [
             CandidatePlans(padded=padded[i * L : (i + 1) * L], costs=cost[i * L : (i + 1) * L], dim=dim)

@@ -17,6 +17,18 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 
+def pad_ragged(flat: np.ndarray, lengths: np.ndarray, fill: int) -> np.ndarray:
+    """Rows flat[…] of the given lengths as one (n, max length) int64 matrix, each row sorted and
+    padded at its end with `fill` (≥ every index), in one vectorised pass."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    out = np.full((len(lengths), max(1, int(lengths.max(initial=0)))), fill, dtype=np.int64)
+    first = np.cumsum(lengths) - lengths
+    rows = np.repeat(np.arange(len(lengths)), lengths)
+    out[rows, np.arange(int(lengths.sum())) - np.repeat(first, lengths)] = flat
+    out.sort(axis=1)
+    return out
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class CandidatePlans:
     """One agent's candidate plans as an (L, K) matrix of flat indices: row l holds the indices
@@ -40,13 +52,11 @@ class CandidatePlans:
     def from_ones(cls, ones: Sequence[np.ndarray], costs, dim: int) -> CandidatePlans:
         if len(ones) == 0:
             raise ValueError("an agent must offer at least one plan")
-        rows = [np.sort(np.asarray(o, dtype=np.int64).ravel()) for o in ones]
+        rows = [np.asarray(o, dtype=np.int64).ravel() for o in ones]
         for l, r in enumerate(rows):
-            if r.size and (r[0] < 0 or r[-1] >= dim):
+            if r.size and (r.min() < 0 or r.max() >= dim):
                 raise ValueError(f"plan {l} has an index outside [0, {dim})")
-        padded = np.full((len(rows), max(1, max(r.size for r in rows))), dim, dtype=np.int64)
-        for l, r in enumerate(rows):
-            padded[l, : r.size] = r
+        padded = pad_ragged(np.concatenate(rows), np.array([r.size for r in rows]), dim)
         return cls(padded=padded, costs=np.asarray(costs, dtype=np.float64), dim=dim)
 
     def __len__(self) -> int:

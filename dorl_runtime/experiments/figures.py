@@ -56,6 +56,10 @@ def metrics_figure(res: "StudyResult", path: Path) -> Path:
     axes.flat[-1].axis("off")
     axes.flat[0].legend()
     fig.suptitle(f"{res.study.description} — mean ± std over seeds (eval split)")
+    return _save(plt, fig, path)
+
+
+def _save(plt, fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -94,10 +98,7 @@ def trajectories_figure(res: "StudyResult", path: Path, periods: int = 2) -> Pat
                 ax.plot(c[:1] + jit, r[:1] + jit, "s", color=cmap(u % 20), ms=4)
         ax.set_title(f"{meth}: periods 1–{periods} (seed {ep.seed})\nsolid = period 1, dashed = 2")
     fig.suptitle(f"drone trajectories, {res.study.parameter} = {first}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def battery_figure(res: "StudyResult", path: Path) -> Path | None:
@@ -118,10 +119,7 @@ def battery_figure(res: "StudyResult", path: Path) -> Path | None:
     ax.set_title(f"battery left per period, {res.study.parameter} = {first}")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def stations_figure(res: "StudyResult", path: Path) -> Path | None:
@@ -139,10 +137,7 @@ def stations_figure(res: "StudyResult", path: Path) -> Path | None:
     ax.set_ylabel("energy recharged per episode (kJ)")
     ax.set_title(f"energy per charging station, {res.study.parameter} = {first}")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def training_figure(run: Path, path: Path) -> Path | None:
@@ -185,10 +180,7 @@ def training_figure(run: Path, path: Path) -> Path | None:
     axes[0].legend()
     axes[1].legend()
     fig.suptitle(f"training curves: {run}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def study_figures(res: "StudyResult", out: Path) -> list[Path]:
