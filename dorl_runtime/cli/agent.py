@@ -56,7 +56,7 @@ def _auto_id() -> str | None:
 def _user_error(message: str) -> Exception:
     # Imported only on the error path: dorl_runtime.cli.main pulls in the scenario
     # configuration (pydantic, yaml), which an agent process does not need (memory).
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
 
     return UserError(message)
 

@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
     from dorl_runtime.epos.costs import needs_goal
     from dorl_runtime.epos.dataset import DatasetError, read_dataset
     from dorl_runtime.epos.problem import EposConfig

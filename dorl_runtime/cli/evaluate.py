@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
     from dorl_runtime.coordinator.methods import EVAL_METHODS, EvalRequest, MethodError, evaluate
     from dorl_runtime.coordinator.numpy_policy import PolicyFileError
     from dorl_runtime.coordinator.selectors import SelectorUnavailable

@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
     from dorl_runtime.experiments import figures
     from dorl_runtime.experiments.studies import METHODS, STUDIES, Settings, markdown_table, run_study, write_study
 

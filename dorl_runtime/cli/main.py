@@ -6,12 +6,9 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from dorl_runtime.cli.errors import UserError
 from dorl_runtime.config import ConfigError
 from dorl_runtime.logs import configure_logging, get_logger
-
-
-class UserError(Exception):
-    """Bad input from the user (a file, a flag, a value): printed as one clear line, exit 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -77,7 +77,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _agents_of(dataset: str, n: int | None) -> list[int]:
     from pathlib import Path
 
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
 
     folder = Path(dataset)
     if not folder.is_dir():
@@ -96,7 +96,7 @@ def run_remote(args: argparse.Namespace) -> int:
     import asyncio
 
     from dorl_runtime.agent.keys import check_name
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
     from dorl_runtime.cli.zenoh_opts import credentials_from_args
     from dorl_runtime.epos.problem import EposConfig
     from dorl_runtime.swarm.orchestrator import SwarmError, SwarmSpec, swarm_up
@@ -142,7 +142,7 @@ def _terminate(signum, frame):
 def run_up(args: argparse.Namespace) -> int:
     import asyncio
 
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
     from dorl_runtime.epos.problem import EposConfig
     from dorl_runtime.swarm.faults import FaultPlanError, load_plan
     from dorl_runtime.swarm.orchestrator import SwarmError, SwarmSpec, swarm_up

@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _floats(text: str, n: tuple[int, ...], flag: str) -> tuple[float, ...]:
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
 
     try:
         vals = tuple(float(v) for v in text.replace("x", ",").split(","))
@@ -81,7 +81,7 @@ def _scenario_command(args: argparse.Namespace) -> str:
 
 
 def run_build(args: argparse.Namespace) -> int:
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
     from dorl_runtime.env.traffic.build import build_grid, build_scenario, default_out
     from dorl_runtime.env.traffic.testbed import TestbedError, save_testbed, testbed_info
     from dorl_runtime.logs import get_logger
@@ -129,7 +129,7 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
     from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed, testbed_info
 
     try:

@@ -53,7 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def load_train_config(args: argparse.Namespace):
     """(ScenarioConfig, LearnerConfig) from --config, --set and the direct flags."""
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
     from dorl_runtime.config import ConfigError, apply_overrides, build_config
     from dorl_runtime.coordinator.learner_config import LearnerConfig, build_learner_config, learner_overrides
 
@@ -120,7 +120,7 @@ def _progress(enabled: bool, total: int, done: int):
 
 
 def run(args: argparse.Namespace) -> int:
-    from dorl_runtime.cli.main import UserError
+    from dorl_runtime.cli.errors import UserError
 
     if args.show_learner:
         from dorl_runtime.config import describe_fields

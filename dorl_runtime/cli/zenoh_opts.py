@@ -25,7 +25,7 @@ def credentials_from_args(args: argparse.Namespace) -> Credentials | None:
     try:
         return Credentials.from_sources(args.user, args.password, args.password_file)
     except (ValueError, OSError) as err:
-        from dorl_runtime.cli.main import UserError  # only on the error path (agent memory)
+        from dorl_runtime.cli.errors import UserError  # only on the error path (agent memory)
 
         raise UserError(f"credentials: {err}") from None
 
@@ -33,7 +33,7 @@ def credentials_from_args(args: argparse.Namespace) -> Credentials | None:
 def tls_from_args(args: argparse.Namespace) -> TlsFiles | None:
     if not args.tls_ca:
         if args.tls_cert or args.tls_key:
-            from dorl_runtime.cli.main import UserError
+            from dorl_runtime.cli.errors import UserError
 
             raise UserError("--tls-cert/--tls-key need --tls-ca")
         return None
