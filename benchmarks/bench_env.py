@@ -9,16 +9,11 @@ from dorl_runtime.env.selection import SequentialGreedySelector
 from dorl_runtime.env.traffic.testbed import load_testbed
 from dorl_runtime.env.world import World
 from dorl_runtime.env.baselines import greedy_execution
+from dorl_runtime.epos.selector import EposSelector
 
 
 def selectors():
-    out = {"sequential-greedy": SequentialGreedySelector()}
-    try:
-        from dorl_runtime.epos.selector import EposSelector
-    except ImportError:
-        return out
-    out["epos"] = EposSelector()
-    return out
+    return {"sequential-greedy": SequentialGreedySelector(), "epos": EposSelector()}
 
 
 def main() -> None:

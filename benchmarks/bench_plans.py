@@ -5,7 +5,7 @@ import time
 import numpy as np
 
 from dorl_runtime.config import ScenarioConfig
-from dorl_runtime.env.plans import PlanGenerator
+from dorl_runtime.env.plan_generation import PlanGenerator
 
 
 def main() -> None:

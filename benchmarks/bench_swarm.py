@@ -17,31 +17,36 @@ import asyncio
 import math
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import zenoh
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from dorl_runtime.agent.zconf import ZenohOptions, open_session  # noqa: E402
+from dorl_runtime.agent.zconf import Credentials, ZenohOptions, open_session  # noqa: E402
+from dorl_runtime.epos.dataset import read_dataset  # noqa: E402
+from dorl_runtime.epos.engine import run_cores  # noqa: E402
 from dorl_runtime.epos.problem import EposConfig  # noqa: E402
-from dorl_runtime.swarm.orchestrator import Swarm, SwarmSpec  # noqa: E402
-from dorl_runtime.swarm.procs import Children  # noqa: E402
-from dorl_runtime.swarm.synthetic import write_dataset  # noqa: E402
+from dorl_runtime.epos.tree import depth_levels  # noqa: E402
+from dorl_runtime.logs import configure_logging  # noqa: E402
+from dorl_runtime.swarm.children import Children  # noqa: E402
+from dorl_runtime.swarm.orchestrator import Swarm  # noqa: E402
+from dorl_runtime.swarm.spec import SwarmSpec  # noqa: E402
+from dorl_runtime.swarm.synthetic import write_synthetic_dataset  # noqa: E402
 
 
 def _echo(endpoint: str, user: str, password: str) -> None:
     """Child process: answer every ping on bench/ping with a pong, through an asyncio loop."""
-    from dorl_runtime.agent.zconf import Credentials
 
     async def main():
         loop = asyncio.get_running_loop()
         q: asyncio.Queue = asyncio.Queue()
         opts = ZenohOptions(mode="client", connect=(endpoint,), credentials=Credentials(user, password))
         with open_session(opts) as s:
-            import zenoh
-
             sub = s.declare_subscriber(
                 "dorl/bench/ping", lambda smp: loop.call_soon_threadsafe(q.put_nowait, bytes(smp.payload.to_bytes())))
             print("ready", flush=True)
@@ -59,10 +64,6 @@ def _echo(endpoint: str, user: str, password: str) -> None:
 
 async def one_hop_s(sw: Swarm, rounds: int = 300) -> float:
     """Median one-way time agent → router → agent (half a ping-pong between two processes)."""
-    import subprocess
-
-    import zenoh
-
     endpoint = f"tcp/127.0.0.1:{sw.port}"
     kids = Children()
     echo = kids.spawn("echo", [sys.executable, __file__, "--echo", endpoint, sw.creds.user, sw.creds.password],
@@ -111,9 +112,6 @@ def rss_mb(pid: int) -> float:
 
 def compute_step_s(dataset: Path, iterations: int) -> float:
     """Time one agent core spends per iteration (in-process engine, no network, no encoding)."""
-    from dorl_runtime.epos.dataset import read_dataset
-    from dorl_runtime.epos.engine import run_cores
-
     problem = read_dataset(dataset).problem()
     cfg = EposConfig(iterations=iterations, seed=1)
     run_cores(problem, cfg, encode=False)
@@ -124,8 +122,6 @@ def compute_step_s(dataset: Path, iterations: int) -> float:
 
 def compute_bound_s(agents: int, step_s: float, hop_s: float, cpus: int, children: int = 2) -> float:
     """Communication bound plus compute: each tree level's cores share the machine's CPUs."""
-    from dorl_runtime.epos.tree import depth_levels
-
     levels = depth_levels(agents, children)
     compute = sum(math.ceil(len(lv) / cpus) * step_s for lv in levels)
     return compute + 2 * (len(levels) - 1) * hop_s
@@ -177,14 +173,13 @@ def main() -> None:
     ap.add_argument("--dim", type=int, default=1920, help="Plan length (8×8 cells × 30 minutes).")
     args = ap.parse_args()
     sizes = args.agents or [16, 64]
-    from dorl_runtime.logs import configure_logging
-
     configure_logging(False, "warning")
     print(f"swarm benchmark: {os.cpu_count()} CPUs, {args.plans} plans × {args.dim} values per agent, "
           f"{args.iterations} iterations; agent processes over one Zenoh router on loopback")
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
-            ds = write_dataset(Path(tmp) / f"ds{n}", agents=n, plans=args.plans, dim=args.dim, ones=40, seed=n)
+            ds = write_synthetic_dataset(Path(tmp) / f"ds{n}", agents=n, plans=args.plans, dim=args.dim, ones=40,
+                                         seed=n)
             r = asyncio.run(bench(n, args.iterations, ds))
             rss = r["rss_mb"]
             print(f"\n{n} agents (tree depth {r['depth']}), up in {r['bring_up_s']:.1f} s, completed={r['completed']}")

@@ -13,6 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import libsumo
+
 from dorl_runtime.env.traffic import gridcity
 from dorl_runtime.env.traffic.build import build_grid, build_scenario
 
@@ -30,8 +32,6 @@ def _grid(label: str, start_hour: int) -> None:
 
 def _bare_peak() -> None:
     """The same evening peak stepped by libsumo with no subscriptions: SUMO's own share of the time."""
-    import libsumo
-
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         net = gridcity.build_network(work)

@@ -21,9 +21,9 @@ import tempfile
 import time
 
 from dorl_runtime.config import ScenarioConfig
-from dorl_runtime.coordinator.do_rl import build_do_rl_trainer
 from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.env.traffic.testbed import load_testbed
+from dorl_runtime.methods import do_rl
 
 TARGET_EPISODES, TARGET_S = 5000, 600.0
 
@@ -37,7 +37,7 @@ def run(cfg: ScenarioConfig, learner: LearnerConfig, values, selector: str) -> t
     """Train; (wall s, trainer timings, env timings + CPU seconds of this process and of the
     workers). CPU time is what a shared, overloaded machine cannot inflate much."""
     with tempfile.TemporaryDirectory() as out:
-        trainer = build_do_rl_trainer(cfg, learner, values, out, selector=selector, tensorboard=False)
+        trainer = do_rl.build_trainer(cfg, learner, values, out, selector=selector, tensorboard=False)
         c0, k0 = time.process_time(), children_cpu()
         try:
             t = time.perf_counter()

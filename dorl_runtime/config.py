@@ -79,7 +79,7 @@ class EposSection(_Section):
         description="Stop early once the global cost has not changed for this many iterations "
         "(0: always run every iteration). On the drones' plans the cost settles after ~5 "
         "iterations and the final cost is within 0.03 % of the 40-iteration one, at 1/8 of the work "
-        "(README, EPOS).",
+        "(docs/epos.md).",
     )
 
 

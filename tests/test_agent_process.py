@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from dorl_runtime.swarm.orchestrator import free_port
-from dorl_runtime.swarm.procs import Children, dorl_command
-from dorl_runtime.swarm.synthetic import write_dataset
+from dorl_runtime.swarm.children import Children, dorl_command
+from dorl_runtime.swarm.processes import free_port
+from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -29,7 +29,7 @@ def test_agent_code_imports_neither_torch_nor_the_cli():
 
 
 def test_agent_exits_cleanly_on_sigterm(tmp_path):
-    ds = write_dataset(tmp_path / "ds", agents=1, plans=2, dim=8)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=1, plans=2, dim=8)
     port = free_port()
     with Children(log_dir=str(tmp_path)) as kids:
         r = kids.spawn("router", dorl_command("router", "--listen", f"tcp/127.0.0.1:{port}"), stdout=subprocess.PIPE)

@@ -10,15 +10,16 @@ import msgpack
 import numpy as np
 import pytest
 
-from dorl_runtime.agent.envelope import Envelope, Kind, Rejected, open_envelope, pack_map
+from dorl_runtime.agent.commands import CTL_SENDER, RunCommand
+from dorl_runtime.agent.envelope import Envelope, EnvelopeRejected, Kind, open_envelope, pack_map
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.membership import Membership, digest
-from dorl_runtime.agent.runtime import AgentData, AgentRuntime, CTL_SENDER
+from dorl_runtime.agent.runtime import AgentData, AgentRuntime
 from dorl_runtime.epos.dataset import read_dataset
 from dorl_runtime.epos.engine import run_cores
 from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.swarm.faults import FaultPlanError, parse_plan
-from dorl_runtime.swarm.synthetic import write_dataset
+from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 from dorl_runtime.swarm.wirebytes import parse_ss
 
 # --- membership ---------------------------------------------------------------------------------
@@ -77,7 +78,7 @@ def test_envelope_round_trip_and_golden_bytes():
     ],
 )
 def test_bad_envelopes_are_rejected_with_a_reason(payload, reason):
-    with pytest.raises(Rejected) as err:
+    with pytest.raises(EnvelopeRejected) as err:
         open_envelope(payload, "s1")
     assert err.value.reason == reason
 
@@ -95,8 +96,52 @@ def test_random_bytes_only_ever_raise_rejected():
             data = bytes(data)
         try:
             open_envelope(data, "s1")
-        except Rejected:
+        except EnvelopeRejected:
             pass
+
+
+# --- run commands -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("command", [
+    RunCommand(0, EposConfig()),
+    RunCommand(3, EposConfig(global_cost="var", local_cost="pref", alpha=(0.1, 0.2, 0.0), beta=0.3,
+                             iterations=7, children=3, seed=9, timeout=1.5, converge_after=4,
+                             arithmetic="reference"),
+               mode="all-to-all", warm=False, all_sparse=True),
+])
+def test_run_command_round_trip(command):
+    # through msgpack, as it travels
+    wire_map = msgpack.unpackb(pack_map(command.to_map()), strict_map_key=False)
+    assert RunCommand.from_map(wire_map) == command
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        ({"run": "1"}, "run missing or not int"),
+        ({"epos": None}, "epos missing or not dict"),
+        ({"mode": "ring"}, "mode 'ring'"),
+        ({"warm": 1}, "warm"),
+        ({"epos.iterations": None}, "epos.iterations missing"),
+        ({"epos.seed": True}, "epos.seed missing or not int"),
+        ({"epos.alpha": "x"}, "epos.alpha must be a number or a list of numbers"),
+        ({"epos.beta": []}, "epos.beta must be a number or a list of numbers"),
+        ({"epos.timeout": "2"}, "epos.timeout"),
+        ({"epos.global_cost": "nope"}, "global_cost 'nope'"),
+        ({"epos.alpha": 2.0}, "alpha must be in [0, 1]"),
+        ({"epos.all_sparse": "yes"}, "epos.all_sparse"),
+    ],
+)
+def test_malformed_run_command_names_the_field(change, words):
+    body = RunCommand(1, EposConfig(timeout=1.0)).to_map()
+    for field, value in change.items():
+        target, _, name = field.rpartition(".")
+        (body[target] if target else body)[name] = value
+    with pytest.raises(EnvelopeRejected) as err:
+        RunCommand.from_map(body)
+    assert err.value.reason == "bad-body"
+    assert words in err.value.detail
 
 
 # --- fault plans --------------------------------------------------------------------------------
@@ -220,7 +265,7 @@ def _run_body(cfg: EposConfig, run: int = 0) -> dict:
 
 @pytest.fixture
 def dataset(tmp_path):
-    return write_dataset(tmp_path / "ds", agents=9, plans=12, dim=48, ones=5, seed=4)
+    return write_synthetic_dataset(tmp_path / "ds", agents=9, plans=12, dim=48, ones=5, seed=4)
 
 
 def _bus(dataset, n=9) -> Bus:

@@ -10,6 +10,7 @@ from dorl_runtime.env.episodes import run_episode, summarise
 from dorl_runtime.env.parallel import DroneSensingEnv
 from dorl_runtime.env.selection import RandomSelector, SequentialGreedySelector, aggregate
 from dorl_runtime.env.world import World, WorldError
+from dorl_runtime.epos.selector import EposSelector
 
 
 def synthetic_values(periods=40, cells=64, slots=30, seed=0):
@@ -26,12 +27,12 @@ CFG = ScenarioConfig(drones=6, periods=4, plans={"per_group": 16})
 
 
 def test_pettingzoo_parallel_api():
-    parallel_api_test(DroneSensingEnv(CFG, synthetic_values()), num_cycles=10)
+    parallel_api_test(DroneSensingEnv(CFG, synthetic_values(), EposSelector.from_config(CFG.epos)), num_cycles=10)
 
 
 def test_episode_walks_the_eval_split_and_truncates():
     V = synthetic_values()
-    env = DroneSensingEnv(CFG, V)
+    env = DroneSensingEnv(CFG, V, EposSelector.from_config(CFG.epos))
     obs, infos = env.reset(seed=1)
     start = infos["drone_0"]["period"]
     assert 32 <= start <= 36  # eval = last 20 % of 40 periods

@@ -15,7 +15,7 @@ CFG = ScenarioConfig(drones=8, periods=3, plans={"per_group": 32})
 
 def test_default_env_uses_epos_and_passes_the_api_test():
     tb = load_testbed("dense")
-    env = DroneSensingEnv(CFG, tb.values)
+    env = DroneSensingEnv(CFG, tb.values, EposSelector.from_config(CFG.epos))
     assert isinstance(env.world.selector, EposSelector)
     parallel_api_test(env, num_cycles=4)
 

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dorl_runtime.epos.dataset import DatasetError, read_dataset
+from dorl_runtime.epos.dataset import DatasetError, agent_ids, plans_path, read_dataset, write_dataset
 
 TINY = Path(__file__).resolve().parents[1] / "examples" / "epos-tiny"
 
@@ -94,3 +94,32 @@ def test_target_problems(tmp_path):
     (folder / "other.target").write_text("3,2,b\n")
     with pytest.raises(DatasetError, match=r"other\.target:1: 'b' in the target is not a number"):
         read_dataset(folder, target=folder / "other.target")
+
+
+def test_written_dataset_reads_back(tmp_path):
+    # GIVEN plans of three agents (integer counts and fractional values) and a goal
+    plans = {
+        0: (np.array([[1, 0, 2], [0, 0, 1]]), np.array([0.5, 0.125])),
+        7: (np.array([[0.25, 1.5, 0.0]]), np.array([1.0])),
+        12: (np.array([[3, 3, 3], [0, 1, 0]]), np.array([0.0, 0.75])),
+    }
+    # WHEN they are written and read back
+    folder = write_dataset(tmp_path / "d", plans, goal=np.array([1, 2, 3]))
+    data = read_dataset(folder)
+    # THEN ids, values, costs and the goal are the ones written
+    assert agent_ids(folder) == data.ids == (0, 7, 12)
+    for i, aid in enumerate(data.ids):
+        np.testing.assert_array_equal(data.values[i], plans[aid][0])
+        np.testing.assert_array_equal(data.costs[i], plans[aid][1])
+        assert plans_path(folder, aid).is_file()
+    assert data.target.tolist() == [1, 2, 3]
+    assert plans_path(folder, 0).read_text() == "0.5:1,0,2\n0.125:0,0,1\n"
+
+
+def test_files_that_are_not_agents_are_ignored(tmp_path):
+    folder = _write(tmp_path / "d", {3: "0:1,2,3\n", 1: "0:3,2,1\n"})
+    for name in ("agent_x.plans", "agent_.plans", "agent_2.plans.bak", "agent_-4.plans", "notes.txt"):
+        (folder / name).write_text("0:9,9,9\n")
+    assert agent_ids(folder) == (1, 3)
+    assert read_dataset(folder).ids == (1, 3)
+    assert plans_path(folder, 3).name == "agent_3.plans"

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.stats import mannwhitneyu
 
-from dorl_runtime.experiments.studies import STUDIES, pvalues, summarise_rows
+from dorl_runtime.experiments.results import pvalues, summarise_rows
+from dorl_runtime.experiments.studies import STUDIES
 from dorl_runtime.env.metrics import METRIC_NAMES
 from dorl_runtime.env.traffic.testbed import load_testbed
 from cli_helpers import dorl as _dorl

@@ -2,12 +2,17 @@
 
 import csv
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 from cli_helpers import dorl
+
+from dorl_runtime.coordinator.trainer import load_checkpoint
 
 TINY = ["--drones", "3", "--periods", "2", "--set", "plans.per_group=4"]
 TINY_LEARNER = ["--set", "learner.envs=2", "--set", "learner.workers=0", "--set", "learner.eval_interval=2",
@@ -111,12 +116,6 @@ def test_bad_input_is_one_clear_line(tmp_path):
 
 
 def test_first_ctrl_c_stops_at_an_update_boundary_with_a_checkpoint(tmp_path):
-    import os
-    import signal
-    import time
-
-    from dorl_runtime.coordinator.trainer import load_checkpoint
-
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "dorl_runtime", "train", "--episodes", "100000", "--out", str(out), "--selector",

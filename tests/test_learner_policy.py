@@ -1,6 +1,8 @@
 """The policy a drone ships: numpy forward == torch forward; policy files and their errors."""
 
 import json
+import subprocess
+import sys
 import zipfile
 
 import numpy as np
@@ -119,9 +121,6 @@ def test_policy_refuses_a_scenario_it_cannot_read():
 
 
 def test_numpy_policy_module_does_not_import_torch():
-    import subprocess
-    import sys
-
-    code = ("import sys, dorl_runtime.coordinator.numpy_policy, dorl_runtime.coordinator.methods; "
+    code = ("import sys, dorl_runtime.coordinator.numpy_policy, dorl_runtime.methods.registry; "
             "sys.exit(1 if 'torch' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0, "agents must run the policy without torch"

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from dorl_runtime.config import ScenarioConfig
-from dorl_runtime.coordinator.do_rl import build_do_rl_trainer
 from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.coordinator.trainer import TIMING_COLUMNS, CheckpointError, load_checkpoint
+from dorl_runtime.methods.do_rl import build_trainer as build_do_rl_trainer
 
 SCEN = ScenarioConfig(drones=3, periods=3, plans={"per_group": 6}, seed=4)
 LEARN = LearnerConfig(episodes=8, envs=2, workers=0, epochs=2, minibatch=3, hidden=8, eval_interval=4,

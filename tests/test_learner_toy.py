@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from dorl_runtime.coordinator.learner_config import LearnerConfig
-from dorl_runtime.coordinator.rollout import VecMultiAgentEnv, VecStep, collect
+from dorl_runtime.coordinator.rollout import collect
 from dorl_runtime.coordinator.trainer import Trainer
+from dorl_runtime.env.vecenv import VecMultiAgentEnv, VecStep
 
 
 class RememberTheSignal:

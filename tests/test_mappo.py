@@ -1,5 +1,6 @@
 """The MAPPO baseline: the padded timeslot vec env, and train + evaluate end to end (tiny)."""
 
+import csv
 import json
 
 import numpy as np
@@ -7,9 +8,13 @@ import pytest
 import torch
 
 from dorl_runtime.config import ScenarioConfig
-from dorl_runtime.coordinator.mappo import TimeslotVecEnv
-from dorl_runtime.coordinator.rollout import VecMultiAgentEnv
+from dorl_runtime.coordinator.learner_config import LearnerConfig
+from dorl_runtime.coordinator.mappo import build_mappo_trainer
+from dorl_runtime.coordinator.trainer import TIMING_COLUMNS
+from dorl_runtime.env.timeslot import TimeslotWorld
 from dorl_runtime.env.traffic.testbed import load_testbed
+from dorl_runtime.env.vecenv import TimeslotVecEnv, VecMultiAgentEnv
+from dorl_runtime.env.world import World
 from cli_helpers import dorl
 
 TINY = ["--drones", "3", "--periods", "2"]
@@ -77,9 +82,6 @@ def test_padded_steps_are_flagged_invalid_and_carry_no_reward(values):
 def test_the_timeslot_world_flies_the_same_episodes_without_a_plan_book(values):
     # MAPPO's world skips DO-RL's plan generation; its draws came after the episode start, so
     # nothing a MAPPO episode sees changes
-    from dorl_runtime.env.timeslot import TimeslotWorld
-    from dorl_runtime.env.world import World
-
     cfg = ScenarioConfig(drones=4, periods=2)
     lean, full = TimeslotWorld(cfg, values), TimeslotWorld(cfg, values)
     full.world = World(cfg, values, selector=None)
@@ -97,10 +99,6 @@ def test_the_timeslot_world_flies_the_same_episodes_without_a_plan_book(values):
 
 
 def test_mappo_trains_with_the_bptt_kernel_and_resumes_bit_for_bit(values, tmp_path):
-    from dorl_runtime.coordinator.learner_config import LearnerConfig
-    from dorl_runtime.coordinator.mappo import build_mappo_trainer
-    from dorl_runtime.coordinator.trainer import TIMING_COLUMNS
-
     scen = ScenarioConfig(drones=3, periods=2)
     learn = LearnerConfig(episodes=6, envs=2, workers=0, hidden=8, epochs=1, minibatch=30, eval_interval=0,
                           checkpoint_interval=2, seed=5)
@@ -115,8 +113,6 @@ def test_mappo_trains_with_the_bptt_kernel_and_resumes_bit_for_bit(values, tmp_p
             trainer.close()
 
     def rows(out):
-        import csv
-
         with (out / "train.csv").open(newline="") as f:
             return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in csv.DictReader(f)]
 

@@ -6,7 +6,7 @@ import pytest
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.energy import PowerModel
 from dorl_runtime.env.grid import N_ACTIONS, Grid
-from dorl_runtime.env.plans import PlanGenerationError, PlanGenerator
+from dorl_runtime.env.plan_generation import PlanGenerationError, PlanGenerator
 
 
 @pytest.fixture(scope="module", params=[4, 9])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dorl_runtime.config import ConfigError, ScenarioConfig, apply_overrides
-from dorl_runtime.coordinator.selectors import make_selector
+from dorl_runtime.methods.selectors import make_selector
 from dorl_runtime.env.selection import CandidatePlans, aggregate
 from dorl_runtime.env.world import World
 from dorl_runtime.epos.plans import PlanSet
@@ -87,6 +87,6 @@ def test_bad_epos_section_is_named():
 
 
 def test_worker_module_does_not_import_torch():
-    code = "import sys, dorl_runtime.coordinator.vecenv; print('torch' in sys.modules)"
+    code = "import sys, dorl_runtime.env.vecenv; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == "False"

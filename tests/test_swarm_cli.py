@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from dorl_runtime.swarm.procs import dorl_command
-from dorl_runtime.swarm.synthetic import write_dataset
+from dorl_runtime.swarm.children import dorl_command
+from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -44,7 +44,7 @@ def _wait_gone(marker: str, timeout: float = 15.0) -> list[int]:
 
 
 def test_swarm_up_json(tmp_path):
-    ds = write_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
     res = subprocess.run(
         dorl_command("swarm", "up", "--dataset", str(ds), "--iterations", "6", "--runs", "2", "--json"),
         capture_output=True, text=True, timeout=90,
@@ -72,7 +72,7 @@ def test_swarm_up_json(tmp_path):
     ],
 )
 def test_swarm_up_refuses_bad_input(tmp_path, args, words):
-    ds = write_dataset(tmp_path / "ds", agents=2, plans=2, dim=8)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=2, plans=2, dim=8)
     argv = ["swarm", "up"] + (args if "--dataset" in args else ["--dataset", str(ds)] + args)
     res = subprocess.run(dorl_command(*argv), capture_output=True, text=True, timeout=30)
     assert res.returncode == 2, res.stderr
@@ -82,7 +82,7 @@ def test_swarm_up_refuses_bad_input(tmp_path, args, words):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_no_orphans_when_the_orchestrator_stops(tmp_path, sig):
     # GIVEN a swarm in the middle of a very long run
-    ds = write_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
     logs = tmp_path / "logs"
     logs.mkdir()
     proc = subprocess.Popen(
@@ -114,7 +114,7 @@ def test_no_orphans_when_the_orchestrator_stops(tmp_path, sig):
 
 
 def test_swarm_up_with_a_fault_plan(tmp_path):
-    ds = write_dataset(tmp_path / "ds", agents=5, plans=8, dim=32, seed=1)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=5, plans=8, dim=32, seed=1)
     plan = tmp_path / "plan.toml"
     plan.write_text('seed = 2\n[[fault]]\naction = "kill"\nat_iteration = 3\nrandom = 1\n')
     res = subprocess.run(

@@ -14,9 +14,9 @@ import pytest
 import yaml
 
 from dorl_runtime.cli.main import build_parser
-from dorl_runtime.swarm.orchestrator import free_port
-from dorl_runtime.swarm.procs import Children, dorl_command
-from dorl_runtime.swarm.synthetic import write_dataset
+from dorl_runtime.swarm.children import Children, dorl_command
+from dorl_runtime.swarm.processes import free_port
+from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 
 pytestmark = pytest.mark.timeout(120)
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
@@ -74,7 +74,7 @@ def test_deploy_has_the_expected_roles():
 
 @pytest.mark.parametrize("where, argv", deploy_commands(), ids=lambda v: v if isinstance(v, str) else " ".join(v[:4]))
 def test_every_deploy_command_line_is_accepted(where, argv):
-    from dorl_runtime.cli.agent import standalone_parser
+    from dorl_runtime.agent.main import standalone_parser
 
     parser = standalone_parser() if argv[:3] == LEAN_AGENT else build_parser()
     try:
@@ -86,7 +86,7 @@ def test_every_deploy_command_line_is_accepted(where, argv):
 
 def test_kubernetes_flow_with_real_processes(tmp_path):
     # GIVEN the router and agent command lines of deploy/k8s, pointed at this machine
-    ds = write_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
     port = free_port()
     cmds = {_dorl_argv(c)[0]: c for name, c in deploy_commands() if name != "compose.yaml"}
     swap = {"tcp/0.0.0.0:7447": f"tcp/127.0.0.1:{port}", "tcp/dorl-router:7447": f"tcp/127.0.0.1:{port}",
@@ -118,7 +118,7 @@ def test_kubernetes_flow_with_real_processes(tmp_path):
 
 def test_two_routers_one_swarm(tmp_path):
     # GIVEN two routers joined to each other (two "sites") and agents split between them
-    ds = write_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
     pa, pb = free_port(), free_port()
     env = {**os.environ, "DORL_ZENOH_USER": "dorl", "DORL_ZENOH_PASSWORD": "two-sites"}
     with Children() as kids:

@@ -12,8 +12,9 @@ import pytest
 
 from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.swarm.faults import parse_plan
-from dorl_runtime.swarm.orchestrator import Swarm, SwarmSpec
-from dorl_runtime.swarm.synthetic import write_dataset
+from dorl_runtime.swarm.orchestrator import Swarm
+from dorl_runtime.swarm.spec import SwarmSpec
+from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 
 pytestmark = pytest.mark.timeout(150)
 AGENTS = 8
@@ -29,7 +30,7 @@ def _run(spec: SwarmSpec, runs: int):
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    return write_dataset(tmp_path_factory.mktemp("faults") / "ds", agents=AGENTS, plans=12, dim=64, seed=5)
+    return write_synthetic_dataset(tmp_path_factory.mktemp("faults") / "ds", agents=AGENTS, plans=12, dim=64, seed=5)
 
 
 def test_kill_and_freeze_during_a_run(dataset):
@@ -74,7 +75,7 @@ def test_root_killed_and_restarted(dataset):
 def test_fault_experiment_random_victims(tmp_path):
     """A longer experiment (deselected by default): 16 agents, three seeded random victims —
     one killed and restarted, one frozen and thawed, one killed for good — over three runs."""
-    ds = write_dataset(tmp_path / "ds16", agents=16, plans=16, dim=96, seed=9)
+    ds = write_synthetic_dataset(tmp_path / "ds16", agents=16, plans=16, dim=96, seed=9)
     plan = parse_plan({"seed": 21, "fault": [
         {"action": "kill", "at_iteration": 5, "random": 1, "duration_s": 0.5},
         {"action": "freeze", "at_s": 1.0, "random": 1, "duration_s": 2.0},

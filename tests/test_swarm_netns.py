@@ -11,8 +11,9 @@ import pytest
 from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.swarm.faults import parse_plan
 from dorl_runtime.swarm.netns import Topology, netns_supported
-from dorl_runtime.swarm.orchestrator import Swarm, SwarmSpec
-from dorl_runtime.swarm.synthetic import write_dataset
+from dorl_runtime.swarm.orchestrator import Swarm
+from dorl_runtime.swarm.spec import SwarmSpec
+from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 
 pytestmark = [
     pytest.mark.timeout(150),
@@ -40,7 +41,7 @@ def test_topology_links_and_cleanup():
 
 def test_partition_and_heal_during_a_run(tmp_path):
     # GIVEN five agents, each on its own namespace, and a plan that cuts agent 1 off for 2 s
-    ds = write_dataset(tmp_path / "ds", agents=AGENTS, plans=8, dim=64, seed=2)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=AGENTS, plans=8, dim=64, seed=2)
     plan = parse_plan({"fault": [{"action": "partition", "at_s": 0.3, "agents": [1], "duration_s": 2.0}]},
                       list(range(AGENTS)))
     cfg = EposConfig(iterations=300, seed=4, timeout=1.0)
@@ -66,7 +67,7 @@ def test_partition_and_heal_during_a_run(tmp_path):
 def test_delay_and_loss_slow_the_run_but_change_no_selection(tmp_path):
     # GIVEN run 0 clean, then run 1 with the root's link delayed by 25 ms each way and 20 % of
     # a leaf's frames lost (netem where the kernel has it; else a relay and a BPF classifier)
-    ds = write_dataset(tmp_path / "ds", agents=AGENTS, plans=6, dim=32, seed=8)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=AGENTS, plans=6, dim=32, seed=8)
     plan = parse_plan({"fault": [
         {"action": "delay", "run": 1, "at_s": 0.0, "agents": ["root"], "delay_ms": 25},
         {"action": "loss", "run": 1, "at_s": 0.0, "agents": [0], "loss_pct": 20},

@@ -24,9 +24,10 @@ from dorl_runtime.epos.engine import run_cores
 from dorl_runtime.epos.messages import Down, Up
 from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.epos.tree import build_tree
-from dorl_runtime.swarm.orchestrator import Swarm, SwarmSpec
-from dorl_runtime.swarm.procs import dorl_command
-from dorl_runtime.swarm.synthetic import write_dataset
+from dorl_runtime.swarm.children import dorl_command
+from dorl_runtime.swarm.orchestrator import Swarm
+from dorl_runtime.swarm.spec import SwarmSpec
+from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 
 pytestmark = pytest.mark.timeout(120)
 AGENTS = 7
@@ -35,7 +36,7 @@ CFG = EposConfig(iterations=25, seed=11, timeout=1.0)
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    return write_dataset(tmp_path_factory.mktemp("swarm") / "ds", agents=AGENTS, plans=10, dim=96, ones=7, seed=3)
+    return write_synthetic_dataset(tmp_path_factory.mktemp("swarm") / "ds", agents=AGENTS, plans=10, dim=96, ones=7, seed=3)
 
 
 @pytest.fixture(scope="module")

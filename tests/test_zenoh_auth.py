@@ -9,9 +9,9 @@ import threading
 import pytest
 
 from dorl_runtime.agent.zconf import Credentials, ZenohOptions, build_config, open_session
-from dorl_runtime.swarm.orchestrator import free_port
-from dorl_runtime.swarm.procs import Children, dorl_command
-from dorl_runtime.swarm.synthetic import write_dataset
+from dorl_runtime.swarm.children import Children, dorl_command
+from dorl_runtime.swarm.processes import free_port
+from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 
 pytestmark = pytest.mark.timeout(60)
 CREDS = Credentials("dorl", "s3cret-pw")
@@ -65,7 +65,7 @@ def test_strangers_are_refused(router, creds):
 
 
 def test_agent_without_credentials_cannot_join(router, tmp_path):
-    ds = write_dataset(tmp_path / "ds", agents=1, plans=2, dim=8)
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=1, plans=2, dim=8)
     res = subprocess.run(
         dorl_command("agent", "--id", "0", "--connect", router, "--dataset", str(ds),
                      "--user", "dorl", "--password", "wrong", "--connect-timeout-ms", "300"),

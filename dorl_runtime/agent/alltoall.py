@@ -14,13 +14,17 @@ travel in this mode — that is the point of the comparison, and the reason the 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dorl_runtime.agent.envelope import Envelope, Kind, Rejected, pack_map, unpack_map
+from dorl_runtime.agent.envelope import Envelope, EnvelopeRejected, Kind, pack_map, unpack_map
 from dorl_runtime.epos import wire
 from dorl_runtime.epos.costs import global_cost
 from dorl_runtime.epos.problem import EposConfig
+
+if TYPE_CHECKING:
+    from dorl_runtime.agent.runtime import AgentRuntime
 
 
 @dataclass
@@ -40,7 +44,7 @@ class ShareState:
 class AllToAll:
     """Drives one all-to-all run for an `AgentRuntime` (which owns puts, timers and reports)."""
 
-    def __init__(self, rt, run: int, config: EposConfig) -> None:
+    def __init__(self, rt: AgentRuntime, run: int, config: EposConfig) -> None:
         self.rt = rt
         members = tuple(int(m) for m in rt.membership.members if m.isdigit())
         self.st = ShareState(run, config, members, started_wall=rt.clock())
@@ -70,31 +74,29 @@ class AllToAll:
         # One put, U − 1 deliveries: meter what the receivers get, as the tree's messages are.
         for _ in range(len(st.members) - 1):
             rt.meter.sent(key, "share", st.iteration, len(payload))
-        rt._put(key, payload)
-        token = ("share", st.run, st.iteration)
-        rt._timers.add(token)
-        rt._set_timer(token, rt.epos_timeout_s)
+        rt.put(key, payload)
+        rt.set_timer(("share", st.run, st.iteration), rt.epos_timeout_s)
         self._maybe_advance()
 
     def on_share(self, env: Envelope) -> None:
         st = self.st
         if env.run != st.run:
-            raise Rejected("stale-run" if env.run < st.run else "future-run", f"run {env.run}")
+            raise EnvelopeRejected("stale-run" if env.run < st.run else "future-run", f"run {env.run}")
         if st.finished:
-            raise Rejected("run-finished", f"run {env.run}")
+            raise EnvelopeRejected("run-finished", f"run {env.run}")
         if not env.sender.isdigit() or int(env.sender) not in st.members:
-            raise Rejected("not-member", env.sender[:20])
+            raise EnvelopeRejected("not-member", env.sender[:20])
         if int(env.sender) == self.rt.id:
             return  # our own share, echoed by the share/* subscription
         body = unpack_map(env.body, {"iteration": int, "plan": list})
         if body["iteration"] < st.iteration:
-            raise Rejected("stale-iteration", f"{body['iteration']} < {st.iteration}")
+            raise EnvelopeRejected("stale-iteration", f"{body['iteration']} < {st.iteration}")
         try:
             vec = wire.decode_vector(body["plan"])
         except wire.WireError as err:
-            raise Rejected("bad-body", str(err)[:80]) from None
+            raise EnvelopeRejected("bad-body", str(err)[:80]) from None
         if vec.size != self.rt.data.plans.dim:
-            raise Rejected("bad-body", f"plan of {vec.size} values")
+            raise EnvelopeRejected("bad-body", f"plan of {vec.size} values")
         st.got.setdefault(body["iteration"], {})[int(env.sender)] = vec
         self._maybe_advance()
 
@@ -122,10 +124,7 @@ class AllToAll:
             rt.report({"ev": "iteration", "run": st.run, "epoch": 0, "iteration": st.iteration,
                        "global_cost": float(global_cost(st.config.global_cost, total, rt.data.goal)),
                        "local_cost": 0.0, "unfairness": 0.0, "agents": len(st.members), "t": rt.clock()})
-        token = ("share", st.run, st.iteration)
-        if token in rt._timers:
-            rt._timers.discard(token)
-            rt._cancel_timer(token)
+        rt.cancel_timer(("share", st.run, st.iteration))
         st.iteration += 1
         if st.iteration >= st.config.iterations:
             st.finished = True

@@ -7,7 +7,7 @@ sent it, which run and which view (epoch number and member-set digest) it belong
 encoding for EPOS messages, a msgpack map for control and reports). Anything that arrives on a
 key an agent listens to goes through `open_envelope` first: a payload that is too big, is not
 msgpack, is not an envelope, has another schema version or comes from another swarm raises
-`Rejected` with a short reason that the agent logs and counts. Remote input never raises
+`EnvelopeRejected` with a short reason that the agent logs and counts. Remote input never raises
 anything else.
 """
 
@@ -31,8 +31,12 @@ class Kind(IntEnum):
     VIEW = 5  # view agreement after a failure (sync to the new root, resume from it)
 
 
-class Rejected(Exception):
-    """A remote payload was refused; `reason` is a short, countable label."""
+class EnvelopeRejected(Exception):
+    """A remote payload was refused; `reason` is a short, countable label.
+
+    Raised for the envelope and for what it carries (a body, a run or view that does not fit);
+    the EPOS core's own `messages.Rejected` is an effect, not this exception.
+    """
 
     def __init__(self, reason: str, detail: str = "") -> None:
         super().__init__(f"{reason}: {detail}" if detail else reason)
@@ -62,38 +66,38 @@ class Envelope:
 
 def _int(value, name: str, lo: int = -1, hi: int = 2**63 - 1) -> int:
     if type(value) is not int or not lo <= value <= hi:
-        raise Rejected("bad-field", f"{name}={value!r:.40}")
+        raise EnvelopeRejected("bad-field", f"{name}={value!r:.40}")
     return value
 
 
 def open_envelope(payload: bytes, swarm: str, max_payload: int = MAX_PAYLOAD) -> Envelope:
-    """Decode and check one payload; raises Rejected, never anything else."""
+    """Decode and check one payload; raises EnvelopeRejected, never anything else."""
     if len(payload) > max_payload:
-        raise Rejected("oversized", f"{len(payload)} bytes > {max_payload}")
+        raise EnvelopeRejected("oversized", f"{len(payload)} bytes > {max_payload}")
     try:
         obj = msgpack.unpackb(
             payload, raw=False, use_list=True, strict_map_key=True,
             max_bin_len=max_payload, max_str_len=1024, max_array_len=64, max_map_len=64,
         )
     except Exception as err:  # msgpack raises many types on garbage; all mean the same here
-        raise Rejected("not-msgpack", type(err).__name__) from None
+        raise EnvelopeRejected("not-msgpack", type(err).__name__) from None
     if not isinstance(obj, list) or len(obj) != 11 or obj[0] != MAGIC:
-        raise Rejected("not-envelope", f"{type(obj).__name__}")
+        raise EnvelopeRejected("not-envelope", f"{type(obj).__name__}")
     _, version, env_swarm, kind, sender, inc, run, epoch, view, iteration, body = obj
     if version != VERSION:
-        raise Rejected("schema-version", f"{version!r:.20} != {VERSION}")
+        raise EnvelopeRejected("schema-version", f"{version!r:.20} != {VERSION}")
     if env_swarm != swarm:
-        raise Rejected("wrong-swarm", f"{env_swarm!r:.40}")
+        raise EnvelopeRejected("wrong-swarm", f"{env_swarm!r:.40}")
     try:
         kind = Kind(kind)
     except (ValueError, TypeError):
-        raise Rejected("bad-kind", f"{kind!r:.20}") from None
+        raise EnvelopeRejected("bad-kind", f"{kind!r:.20}") from None
     if not isinstance(sender, str) or not 0 < len(sender) <= 64:
-        raise Rejected("bad-field", "sender")
+        raise EnvelopeRejected("bad-field", "sender")
     if not isinstance(body, bytes):
-        raise Rejected("bad-field", "body")
+        raise EnvelopeRejected("bad-field", "body")
     if not isinstance(view, str) or len(view) > 32:
-        raise Rejected("bad-field", "view")
+        raise EnvelopeRejected("bad-field", "view")
     return Envelope(
         env_swarm, kind, sender, _int(inc, "incarnation", 0), _int(run, "run"),
         _int(epoch, "epoch", 0), view, _int(iteration, "iteration"), body,
@@ -109,10 +113,10 @@ def unpack_map(body: bytes, required: dict[str, type]) -> dict:
     try:
         obj = msgpack.unpackb(body, raw=False, strict_map_key=False)
     except Exception as err:
-        raise Rejected("bad-body", type(err).__name__) from None
+        raise EnvelopeRejected("bad-body", type(err).__name__) from None
     if not isinstance(obj, dict):
-        raise Rejected("bad-body", "not a map")
+        raise EnvelopeRejected("bad-body", "not a map")
     for name, typ in required.items():
         if not isinstance(obj.get(name), typ) or (typ is int and isinstance(obj.get(name), bool)):
-            raise Rejected("bad-body", f"field {name!r} missing or not {typ.__name__}")
+            raise EnvelopeRejected("bad-body", f"field {name!r} missing or not {typ.__name__}")
     return obj

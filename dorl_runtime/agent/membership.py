@@ -14,7 +14,7 @@ carries, so a message from before the repair is recognised and dropped.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 
 def agent_sort_key(agent: str) -> tuple:

@@ -17,6 +17,8 @@ import signal
 import time
 from dataclasses import dataclass
 
+import zenoh
+
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.runtime import AgentData, AgentRuntime
 from dorl_runtime.agent.zconf import ZenohOptions, open_session
@@ -41,8 +43,6 @@ class ZenohDriver:
     """Turns the runtime's puts and timers into Zenoh puts and loop timers."""
 
     def __init__(self, session, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue) -> None:
-        import zenoh
-
         self._session = session
         self._loop = loop
         self._queue = queue
@@ -90,8 +90,6 @@ def _bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, channel: str)
 
 
 def _liveliness_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
-    import zenoh
-
     def callback(sample) -> None:
         try:
             item = ("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.DELETE)

@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import zenoh
+
 DEFAULT_LEASE_MS = 1000
 TX_QUEUE_BATCHES = 16
 ENV_USER = "DORL_ZENOH_USER"
@@ -102,9 +104,7 @@ def _put(conf, key: str, value: object) -> None:
 
 
 def build_config(opts: ZenohOptions):
-    """A `zenoh.Config` for these options (zenoh is imported here, after any fork)."""
-    import zenoh
-
+    """A `zenoh.Config` for these options."""
     conf = zenoh.Config()
     _put(conf, "mode", opts.mode)
     if opts.listen:
@@ -143,6 +143,4 @@ def build_config(opts: ZenohOptions):
 
 def open_session(opts: ZenohOptions):
     """Open a session; `with open_session(opts) as s:` closes it on every path."""
-    import zenoh
-
     return zenoh.open(build_config(opts))

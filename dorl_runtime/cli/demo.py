@@ -5,9 +5,26 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
+from rich.console import Console
+from rich.table import Table
+
+from dorl_runtime.cli.errors import UserError
+from dorl_runtime.cli.experiment import policy_files
 from dorl_runtime.cli.options import add_config_options, config_from_args
+from dorl_runtime.config import ScenarioConfig
+from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+from dorl_runtime.env.metrics import METRIC_NAMES
+from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
+from dorl_runtime.env.world import WorldError
+from dorl_runtime.experiments import figures
+from dorl_runtime.experiments.results import StudyResult, write_csv
+from dorl_runtime.experiments.runner import Settings, run_study, train_policy
+from dorl_runtime.experiments.studies import Point, Study
 from dorl_runtime.logs import get_logger
+from dorl_runtime.methods.registry import COMPARED, LEARNING_METHODS
+from dorl_runtime.methods.selectors import SelectorUnavailable
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -33,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", action="append", default=[], metavar="METHOD=FILE",
                    help="Use this policy .npz (or `dorl train` run folder) for do-rl or mappo instead of the "
                    "shipped one (repeatable).")
-    p.add_argument("--methods", default="do-rl,epos,mappo,greedy", help="Comma-separated methods (default all four).")
+    p.add_argument("--methods", default=",".join(COMPARED), help="Comma-separated methods (default all four).")
     p.add_argument("--no-figures", action="store_true", help="Skip the figures (CSV and table only).")
     p.add_argument("--json", action="store_true", help="Print one JSON object instead of a table.")
     add_config_options(p)
@@ -41,81 +58,104 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rich.console import Console
-    from rich.table import Table
+    cfg, methods, budget, policies = _options(args)
+    out = Path(args.out)
+    try:
+        values = load_testbed(cfg.testbed).values
+        if args.train:
+            policies |= _train_from_scratch(cfg, values, methods, budget, out)
+        res = _evaluate(cfg, methods, args.seeds, policies, out)
+    except (TestbedError, WorldError, PolicyFileError, SelectorUnavailable) as err:
+        raise UserError(str(err)) from None
+    figs = _write_files(res, out, policies, train=args.train, draw=not args.no_figures)
+    if args.json:
+        _print_json(cfg, args.seeds, res, figs)
+    else:
+        _print_table(cfg, args.seeds, res, figs, out)
+    return 0
 
-    from dorl_runtime.cli.errors import UserError
-    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
-    from dorl_runtime.coordinator.selectors import SelectorUnavailable
-    from dorl_runtime.env.metrics import METRIC_NAMES
-    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
-    from dorl_runtime.env.world import WorldError
-    from dorl_runtime.experiments import figures
-    from dorl_runtime.experiments.studies import METHODS, Point, Settings, Study, run_study, train_policy, write_csv
 
+def _options(args: argparse.Namespace) -> tuple[ScenarioConfig, tuple[str, ...], dict[str, int], dict[str, Path]]:
+    """The scenario, the methods, the training budget per learning method and the given policies."""
     cfg = config_from_args(args, drones=args.drones, periods=args.periods, testbed=args.testbed, seed=args.seed)
     if args.seeds < 1:
         raise UserError(f"--seeds {args.seeds}: need at least 1 seed")
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
-    bad = [m for m in methods if m not in METHODS]
+    bad = [m for m in methods if m not in COMPARED]
     if bad:
-        raise UserError(f"--methods: unknown {', '.join(bad)}; choose from {', '.join(METHODS)}")
+        raise UserError(f"--methods: unknown {', '.join(bad)}; choose from {', '.join(COMPARED)}")
     try:
         budget = [int(x) for x in args.train_episodes.split(",")]
     except ValueError:
         raise UserError(f"--train-episodes {args.train_episodes!r}: need N or N,M (integers)") from None
-    budget_of = {"do-rl": budget[0], "mappo": budget[-1]}
-    out = Path(args.out)
+    return cfg, methods, {"do-rl": budget[0], "mappo": budget[-1]}, policy_files(args.policy)
+
+
+def _train_from_scratch(cfg: ScenarioConfig, values, methods: tuple[str, ...], budget: dict[str, int],
+                        out: Path) -> dict[str, Path]:
+    """--train: a policy per learning method, trained here into OUT/train-METHOD."""
     log = get_logger("demo")
+    trained: dict[str, Path] = {}
+    for m in (m for m in methods if m in LEARNING_METHODS):
+        run_dir = out / f"train-{m}"
+        if (run_dir / "train.csv").exists():
+            raise UserError(f"{run_dir} already holds a run; remove it or choose another --out")
+        log.info("training from scratch", method=m, episodes=budget[m], out=str(run_dir))
+        info = train_policy(m, cfg, values, run_dir, budget[m])
+        log.info("trained", **info)
+        trained[m] = run_dir / "policy.npz"
+    return trained
+
+
+def _evaluate(cfg: ScenarioConfig, methods: tuple[str, ...], seeds: int, policies: dict[str, Path],
+              out: Path) -> StudyResult:
+    """Every method on the scenario as a one-point study (its rows, summary and p-values)."""
     label = Path(cfg.testbed).stem
     study = Study("demo", "testbed", f"dorl demo: {cfg.drones} drones, {cfg.periods} periods, {label} testbed",
                   lambda quick: [Point(label, label, cfg=cfg)], "")
-    st = Settings(out=out, seeds=args.seeds, methods=methods, first_seed=cfg.seed, train_missing=False)
-    trained: dict[str, Path] = {}
-    for item in args.policy:
-        meth, sep, path = item.partition("=")
-        if not sep or meth not in ("do-rl", "mappo"):
-            raise UserError(f"--policy {item!r}: need do-rl=FILE or mappo=FILE")
-        f = Path(path) / "policy.npz" if Path(path).is_dir() else Path(path)
-        if not f.is_file():
-            raise UserError(f"--policy {item!r}: {f} is not a file")
-        trained[meth] = f
-    try:
-        tb = load_testbed(cfg.testbed)
-        if args.train:
-            for m in (m for m in methods if m in ("do-rl", "mappo")):
-                run_dir = out / f"train-{m}"
-                if (run_dir / "train.csv").exists():
-                    raise UserError(f"{run_dir} already holds a run; remove it or choose another --out")
-                log.info("training from scratch", method=m, episodes=budget_of[m], out=str(run_dir))
-                info = train_policy(m, cfg, tb.values, run_dir, budget_of[m])
-                log.info("trained", **info)
-                trained[m] = run_dir / "policy.npz"
-        log.info("evaluating", methods=",".join(methods), seeds=args.seeds, drones=cfg.drones, periods=cfg.periods)
-        res = run_study(study, st, checkpoints=trained)
-    except (TestbedError, WorldError, PolicyFileError, SelectorUnavailable) as err:
-        raise UserError(str(err)) from None
-    rows = {s["method"]: {m: s[f"{m}_mean"] for m in METRIC_NAMES} for s in res.summary}
-    std = {s["method"]: {m: s[f"{m}_std"] for m in METRIC_NAMES} for s in res.summary}
-    policies = {s["method"]: s["policy"] for s in res.summary if s["method"] in ("do-rl", "mappo")}
+    st = Settings(out=out, seeds=seeds, methods=methods, first_seed=cfg.seed, train_missing=False)
+    get_logger("demo").info("evaluating", methods=",".join(methods), seeds=seeds, drones=cfg.drones,
+                            periods=cfg.periods)
+    return run_study(study, st, checkpoints=policies)
+
+
+def _write_files(res: StudyResult, out: Path, policies: dict[str, Path], train: bool, draw: bool) -> list[Path]:
+    """demo.csv, demo_summary.csv, demo_pvalues.csv and, when drawn, the figures (after --train
+    the training curves too); returns the figures."""
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "demo.csv", res.rows)
     write_csv(out / "demo_summary.csv", res.summary)
     if res.pvalues:
         write_csv(out / "demo_pvalues.csv", res.pvalues)
-    figs = [] if args.no_figures else figures.study_figures(res, out)
-    for m, path in trained.items():
-        if args.train and not args.no_figures:
+    figs = figures.study_figures(res, out) if draw else []
+    for m, path in policies.items():
+        if train and draw:
             f = figures.training_figure(path.parent, out / f"training-{m}.png")
             if f:
                 figs.append(f)
-    if args.json:
-        print(json.dumps({"testbed": cfg.testbed, "drones": cfg.drones, "periods": cfg.periods, "seed": cfg.seed,
-                          "seeds": args.seeds, "methods": rows, "std": std, "policies": policies,
-                          "notes": res.notes, "figures": [str(f) for f in figs]}, indent=2))
-        return 0
+    return figs
+
+
+def _means(res: StudyResult) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, float]], dict[str, str]]:
+    """Per method: every metric's mean, its std, and (learning methods) the policy flown."""
+    rows = {s["method"]: {m: s[f"{m}_mean"] for m in METRIC_NAMES} for s in res.summary}
+    std = {s["method"]: {m: s[f"{m}_std"] for m in METRIC_NAMES} for s in res.summary}
+    policies = {s["method"]: s["policy"] for s in res.summary if s["method"] in LEARNING_METHODS}
+    return rows, std, policies
+
+
+def _print_json(cfg: ScenarioConfig, seeds: int, res: StudyResult, figs: list[Path]) -> None:
+    rows, std, policies = _means(res)
+    report: dict[str, Any] = {"testbed": cfg.testbed, "drones": cfg.drones, "periods": cfg.periods, "seed": cfg.seed,
+                              "seeds": seeds, "methods": rows, "std": std, "policies": policies,
+                              "notes": res.notes, "figures": [str(f) for f in figs]}
+    print(json.dumps(report, indent=2))
+
+
+def _print_table(cfg: ScenarioConfig, seeds: int, res: StudyResult, figs: list[Path], out: Path) -> None:
+    rows, std, policies = _means(res)
     table = Table(title=f"{cfg.testbed} testbed, {cfg.drones} drones, {cfg.periods} periods (eval split), "
-                        f"seeds {cfg.seed}..{cfg.seed + args.seeds - 1}: mean ± std")
+                        f"seeds {cfg.seed}..{cfg.seed + seeds - 1}: mean ± std")
     table.add_column("method")
     for m in METRIC_NAMES:
         table.add_column(m, justify="right")
@@ -136,4 +176,3 @@ def run(args: argparse.Namespace) -> int:
         con.print(f"note: {n}")
     if figs:
         con.print(f"figures in {out}: " + ", ".join(f.name for f in figs))
-    return 0

@@ -6,29 +6,37 @@ import argparse
 import json
 from pathlib import Path
 
+from rich.console import Console
+from rich.table import Table
+
+from dorl_runtime.cli.errors import UserError
 from dorl_runtime.cli.options import add_config_options, config_from_args
+from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
+from dorl_runtime.env.world import WorldError
 from dorl_runtime.logs import get_logger
+from dorl_runtime.methods.evaluation import EvalRequest, MethodError
+from dorl_runtime.methods.registry import METHODS, evaluate
+from dorl_runtime.methods.selectors import SELECTOR_NAMES, SelectorUnavailable
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from dorl_runtime.coordinator.methods import EVAL_METHODS
-
-    listed = "; ".join(f"{m.name}: {m.description}" for m in EVAL_METHODS.values())
+    listed = "; ".join(f"{m.name}: {m.description}" for m in METHODS.values())
     p = sub.add_parser(
         "evaluate",
-        help=f"Evaluate a method ({', '.join(EVAL_METHODS)}) on the evaluation split over several seeds.",
+        help=f"Evaluate a method ({', '.join(METHODS)}) on the evaluation split over several seeds.",
         description="Runs one episode per seed 0..K-1 on the evaluation split (the last 20% of the "
         f"testbed's periods) and prints every metric's mean and std over seeds. Methods: {listed}. "
         "Without --checkpoint, a learning method uses the policy shipped with the package.",
     )
-    p.add_argument("--method", required=True, help=f"One of {', '.join(EVAL_METHODS)}.")
+    p.add_argument("--method", required=True, help=f"One of {', '.join(METHODS)}.")
     p.add_argument("--checkpoint", default=None, metavar="F", help="A policy .npz, or a `dorl train` run folder.")
     p.add_argument("--testbed", default=None, help="dense, sparse or an .npz path (default dense).")
     p.add_argument("--drones", type=int, default=None, help="Drones U (default 16).")
     p.add_argument("--periods", type=int, default=None, help="Periods T per episode (default 8).")
     p.add_argument("--seeds", type=int, default=5, metavar="K", help="Episodes, seeds 0..K-1 (default 5).")
     p.add_argument(
-        "--selector", default="auto", choices=["auto", "epos", "sequential-greedy", "random"],
+        "--selector", default="auto", choices=list(SELECTOR_NAMES),
         help="Plan selector for do-rl (auto: EPOS when installed).",
     )
     p.add_argument("--json", action="store_true", help="Print one JSON object {method, seeds, metrics}.")
@@ -37,21 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rich.console import Console
-    from rich.table import Table
-
-    from dorl_runtime.cli.errors import UserError
-    from dorl_runtime.coordinator.methods import EVAL_METHODS, EvalRequest, MethodError, evaluate
-    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
-    from dorl_runtime.coordinator.selectors import SelectorUnavailable
-    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
-    from dorl_runtime.env.world import WorldError
-
-    if args.method not in EVAL_METHODS:
-        raise UserError(f"unknown method {args.method!r}; choose one of {', '.join(EVAL_METHODS)}")
+    if args.method not in METHODS:
+        raise UserError(f"unknown method {args.method!r}; choose one of {', '.join(METHODS)}")
     if args.seeds < 1:
         raise UserError(f"--seeds {args.seeds}: need at least 1 seed")
-    if args.checkpoint and not EVAL_METHODS[args.method].uses_checkpoint:
+    if args.checkpoint and not METHODS[args.method].learns:
         raise UserError(f"--checkpoint: the {args.method} method does not learn, it takes no checkpoint")
     cfg = config_from_args(args, drones=args.drones, periods=args.periods, testbed=args.testbed)
     log = get_logger("evaluate")

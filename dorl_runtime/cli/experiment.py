@@ -7,12 +7,17 @@ import json
 import time
 from pathlib import Path
 
+from dorl_runtime.cli.errors import UserError
+from dorl_runtime.experiments import figures
+from dorl_runtime.experiments.results import markdown_table
+from dorl_runtime.experiments.runner import Settings, run_study, write_study
+from dorl_runtime.experiments.studies import STUDIES
 from dorl_runtime.logs import get_logger
+from dorl_runtime.methods.registry import COMPARED, LEARNING_METHODS
+from dorl_runtime.methods.selectors import SELECTOR_NAMES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from dorl_runtime.experiments.studies import STUDIES
-
     listed = "; ".join(f"{s.name}: {s.description}" for s in STUDIES.values())
     p = sub.add_parser(
         "experiment",
@@ -38,25 +43,36 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "at every point whose observations it reads (repeatable).")
     p.add_argument("--runs", default=None, metavar="DIR[,DIR]",
                    help="Also draw the training curves of these `dorl train` run folders.")
-    p.add_argument("--selector", default="auto", choices=["auto", "epos", "sequential-greedy", "random"],
+    p.add_argument("--selector", default="auto", choices=list(SELECTOR_NAMES),
                    help="Plan selector of DO-RL (auto: EPOS when installed).")
     p.add_argument("--json", action="store_true", help="Print a JSON summary (files, notes) at the end.")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from dorl_runtime.cli.errors import UserError
-    from dorl_runtime.experiments import figures
-    from dorl_runtime.experiments.studies import METHODS, STUDIES, Settings, markdown_table, run_study, write_study
+def policy_files(items: list[str]) -> dict[str, Path]:
+    """--policy METHOD=FILE (a policy .npz or a `dorl train` run folder), by learning method."""
+    files: dict[str, Path] = {}
+    for item in items:
+        meth, sep, path = item.partition("=")
+        if not sep or meth not in LEARNING_METHODS:
+            raise UserError(f"--policy {item!r}: need do-rl=FILE or mappo=FILE")
+        p = Path(path)
+        p = p / "policy.npz" if p.is_dir() else p
+        if not p.is_file():
+            raise UserError(f"--policy {item!r}: {p} is not a file")
+        files[meth] = p
+    return files
 
+
+def run(args: argparse.Namespace) -> int:
     log = get_logger("experiment")
     seeds = args.seeds if args.seeds is not None else (2 if args.quick else 5)
     if seeds < 1:
         raise UserError(f"--seeds {seeds}: need at least 1 seed")
-    methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods else METHODS
-    bad = [m for m in methods if m not in METHODS]
+    methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods else COMPARED
+    bad = [m for m in methods if m not in COMPARED]
     if bad:
-        raise UserError(f"--methods: unknown {', '.join(bad)}; choose from {', '.join(METHODS)}")
+        raise UserError(f"--methods: unknown {', '.join(bad)}; choose from {', '.join(COMPARED)}")
     budget = {"do-rl": 16, "mappo": 8} if args.quick else {"do-rl": 400, "mappo": 80}
     if args.train_episodes:
         try:
@@ -65,16 +81,7 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--train-episodes {args.train_episodes!r}: need N or N,M (integers)") from None
         budget["do-rl"] = parts[0]
         budget["mappo"] = parts[1] if len(parts) > 1 else parts[0]
-    checkpoints: dict[str, Path] = {}
-    for item in args.policy:
-        meth, sep, path = item.partition("=")
-        if not sep or meth not in ("do-rl", "mappo"):
-            raise UserError(f"--policy {item!r}: need do-rl=FILE or mappo=FILE")
-        p = Path(path)
-        p = p / "policy.npz" if p.is_dir() else p
-        if not p.is_file():
-            raise UserError(f"--policy {item!r}: {p} is not a file")
-        checkpoints[meth] = p
+    checkpoints = policy_files(args.policy)
     names = list(STUDIES) if args.name == "all" else [args.name]
     out = Path(args.out or f"out/experiments/{args.name}{'-quick' if args.quick else ''}")
     st = Settings(out=out, quick=args.quick, seeds=seeds, methods=methods, train_episodes=budget,

@@ -1,4 +1,8 @@
-"""Entry point of the `dorl` console script."""
+"""Entry point of the `dorl` console script.
+
+Every command module is imported here to register its sub-command; each keeps what is slow to
+import (torch, zenoh, scipy, matplotlib) inside its `run`, so `dorl --help` stays fast.
+"""
 
 from __future__ import annotations
 
@@ -6,38 +10,35 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from dorl_runtime.cli import (
+    agent,
+    config_cmd,
+    demo,
+    epos,
+    evaluate,
+    experiment,
+    router,
+    swarm,
+    traffic,
+    train,
+)
 from dorl_runtime.cli.errors import UserError
 from dorl_runtime.config import ConfigError
 from dorl_runtime.logs import configure_logging, get_logger
 
+# the order `dorl --help` lists the commands in
+COMMANDS = (demo, traffic, config_cmd, epos, router, agent, swarm, train, evaluate, experiment)
+
 
 def build_parser() -> argparse.ArgumentParser:
-    from dorl_runtime.cli import config_cmd, demo, traffic
-
     parser = argparse.ArgumentParser(
         prog="dorl", description="DO-RL drone swarm runtime: testbeds, EPOS, swarms and learning."
     )
     parser.add_argument("--log-json", action="store_true", help="Write logs as JSON lines.")
     parser.add_argument("--log-level", default="info", help="debug, info, warning or error.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (demo, traffic, config_cmd):
+    for module in COMMANDS:
         module.register(sub)
-    try:
-        from dorl_runtime.cli import epos as epos_cmd
-    except ImportError:  # the EPOS commands arrive with dorl_runtime.epos
-        epos_cmd = None
-    if epos_cmd is not None:
-        epos_cmd.register(sub)
-    from dorl_runtime.cli import agent as agent_cmd, router as router_cmd, swarm as swarm_cmd
-
-    for module in (router_cmd, agent_cmd, swarm_cmd):
-        module.register(sub)
-    from dorl_runtime.coordinator import mappo as _mappo  # noqa: F401  (registers the mappo method)
-    from dorl_runtime.cli import evaluate as evaluate_cmd, train as train_cmd
-    for module in (train_cmd, evaluate_cmd):
-        module.register(sub)
-    from dorl_runtime.cli import experiment as experiment_cmd
-    experiment_cmd.register(sub)
     return parser
 
 

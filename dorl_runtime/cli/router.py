@@ -8,7 +8,12 @@ import tempfile
 import threading
 from pathlib import Path
 
-from dorl_runtime.cli.zenoh_opts import add_auth_options, credentials_from_args, tls_from_args
+import zenoh
+
+from dorl_runtime.agent.options import StartupError, add_zenoh_options, credentials_from_args, tls_from_args
+from dorl_runtime.agent.zconf import ZenohOptions, open_session
+from dorl_runtime.cli.errors import UserError
+from dorl_runtime.logs import get_logger
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,17 +30,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--auth-file", metavar="FILE",
         help="Dictionary of accepted `user:password` lines; by default the --user/--password pair.",
     )
-    add_auth_options(p)
+    add_zenoh_options(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from dorl_runtime.agent.zconf import ZenohOptions, open_session
-    from dorl_runtime.cli.errors import UserError
-    from dorl_runtime.logs import get_logger
-
     log = get_logger("dorl.router")
-    creds = credentials_from_args(args)
+    try:
+        creds = credentials_from_args(args)
+        tls = tls_from_args(args)
+    except StartupError as err:
+        raise UserError(str(err)) from None
     tmp = None
     dictionary = args.auth_file
     if dictionary is not None and not Path(dictionary).is_file():
@@ -47,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         opts = ZenohOptions(
             mode="router", listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
             connect=tuple(args.connect), lease_ms=args.lease_ms, credentials=creds,
-            dictionary_file=dictionary, tls=tls_from_args(args),
+            dictionary_file=dictionary, tls=tls,
         )
     except ValueError as err:
         raise UserError(str(err)) from None
@@ -64,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"dorl-router ready zid={session.zid()} listen={','.join(opts.listen)}", flush=True)
             log.info("router up", zid=str(session.zid()), listen=opts.listen, auth=creds is not None)
             stop.wait()
-    except Exception as err:  # zenoh.ZError: port taken, bad endpoint, bad TLS files
+    except zenoh.ZError as err:  # port taken, bad endpoint, bad TLS files
         raise UserError(f"router could not start: {err}") from None
     finally:
         if tmp is not None:

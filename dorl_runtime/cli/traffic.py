@@ -7,6 +7,13 @@ import json
 import shlex
 from pathlib import Path
 
+from dorl_runtime.cli.errors import UserError
+from dorl_runtime.env.traffic.build import build_grid, build_scenario, default_out
+from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed, save_testbed, testbed_info
+from dorl_runtime.logs import get_logger
+
+log = get_logger("dorl.traffic")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("traffic", help="Build or inspect traffic testbeds (required sensing values V[t,n,s]).")
@@ -50,8 +57,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _floats(text: str, n: tuple[int, ...], flag: str) -> tuple[float, ...]:
-    from dorl_runtime.cli.errors import UserError
-
     try:
         vals = tuple(float(v) for v in text.replace("x", ",").split(","))
     except ValueError:
@@ -81,12 +86,6 @@ def _scenario_command(args: argparse.Namespace) -> str:
 
 
 def run_build(args: argparse.Namespace) -> int:
-    from dorl_runtime.cli.errors import UserError
-    from dorl_runtime.env.traffic.build import build_grid, build_scenario, default_out
-    from dorl_runtime.env.traffic.testbed import TestbedError, save_testbed, testbed_info
-    from dorl_runtime.logs import get_logger
-
-    log = get_logger("dorl.traffic")
     source = args.source or ("grid" if args.net is None else None)
     try:
         if source == "grid":
@@ -129,9 +128,6 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    from dorl_runtime.cli.errors import UserError
-    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed, testbed_info
-
     try:
         tb = load_testbed(args.testbed)
     except TestbedError as err:

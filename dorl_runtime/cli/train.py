@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import signal
 import time
@@ -11,13 +12,22 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from dorl_runtime.cli.errors import UserError
+from dorl_runtime.config import ConfigError, apply_overrides, build_config, describe_fields
+from dorl_runtime.coordinator.learner_config import LearnerConfig, build_learner_config, learner_overrides
+from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
+from dorl_runtime.env.vecenv import WorkerError
+from dorl_runtime.env.world import WorldError
 from dorl_runtime.logs import get_logger
+from dorl_runtime.methods.registry import LEARNING_METHODS, METHODS
+from dorl_runtime.methods.selectors import SELECTOR_NAMES, SelectorUnavailable
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from dorl_runtime.coordinator.methods import TRAIN_METHODS
-
     p = sub.add_parser(
         "train",
         help="Train DO-RL's direction policy with multi-agent PPO (CTDE).",
@@ -27,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(what a drone runs) to --out. The configuration file holds scenario fields at the top "
         "level and PPO fields in a [learner] table (`dorl train --show-learner` lists them).",
     )
-    p.add_argument("--method", default="do-rl", help=f"Method to train: {', '.join(TRAIN_METHODS)} (default do-rl).")
+    p.add_argument("--method", default="do-rl", help=f"Method to train: {', '.join(LEARNING_METHODS)} (default do-rl).")
     p.add_argument("--config", metavar="FILE", help="TOML or YAML: scenario fields, plus a [learner] table.")
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
@@ -42,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--periods", type=int, default=None, help="Periods T per episode (default 8).")
     p.add_argument("--workers", type=int, default=None, help="Worker processes for the worlds (default 2).")
     p.add_argument(
-        "--selector", default="auto", choices=["auto", "epos", "sequential-greedy", "random"],
+        "--selector", default="auto", choices=list(SELECTOR_NAMES),
         help="Plan selector inside the chosen direction (auto: EPOS when installed).",
     )
     p.add_argument("--no-progress", action="store_true", help="No progress bar (logs only).")
@@ -53,10 +63,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def load_train_config(args: argparse.Namespace):
     """(ScenarioConfig, LearnerConfig) from --config, --set and the direct flags."""
-    from dorl_runtime.cli.errors import UserError
-    from dorl_runtime.config import ConfigError, apply_overrides, build_config
-    from dorl_runtime.coordinator.learner_config import LearnerConfig, build_learner_config, learner_overrides
-
     scen: dict[str, Any] = {}
     learn: dict[str, Any] = {}
     if args.config:
@@ -101,9 +107,6 @@ def load_train_config(args: argparse.Namespace):
 
 
 def _progress(enabled: bool, total: int, done: int):
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
     prog = Progress(
         TextColumn("[bold]train"),
         BarColumn(),
@@ -120,26 +123,16 @@ def _progress(enabled: bool, total: int, done: int):
 
 
 def run(args: argparse.Namespace) -> int:
-    from dorl_runtime.cli.errors import UserError
-
     if args.show_learner:
-        from dorl_runtime.config import describe_fields
-        from dorl_runtime.coordinator.learner_config import LearnerConfig
-
         for name, default, desc in describe_fields(LearnerConfig, "learner."):
             print(f"{name:28s} {default:>10s}  {desc}")
         return 0
 
-    from dorl_runtime.coordinator.methods import TRAIN_METHODS
-    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
-    from dorl_runtime.coordinator.vecenv import WorkerError
-    from dorl_runtime.coordinator.selectors import SelectorUnavailable
+    # torch: ~2 s of import, paid only when training (not by --help or --show-learner)
     from dorl_runtime.coordinator.trainer import CHECKPOINT_FILE, CheckpointError, convergence_episode
-    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
-    from dorl_runtime.env.world import WorldError
 
-    if args.method not in TRAIN_METHODS:
-        raise UserError(f"unknown method {args.method!r} for training; choose one of {', '.join(TRAIN_METHODS)}")
+    if args.method not in LEARNING_METHODS:
+        raise UserError(f"unknown method {args.method!r} for training; choose one of {', '.join(LEARNING_METHODS)}")
     cfg, learner = load_train_config(args)
     out = Path(args.out or f"runs/{args.method}-seed{learner.seed}")
     if not args.resume and any((out / f).exists() for f in (CHECKPOINT_FILE, "train.csv")):
@@ -147,7 +140,8 @@ def run(args: argparse.Namespace) -> int:
     log = get_logger("train")
     try:
         tb = load_testbed(cfg.testbed)
-        trainer = TRAIN_METHODS[args.method](cfg, learner, tb.values, out_dir=out, selector=args.selector, resume=args.resume)
+        trainer = METHODS[args.method].build_trainer(cfg, learner, tb.values, out_dir=out, selector=args.selector,
+                                                     resume=args.resume)
     except (TestbedError, WorldError, CheckpointError, SelectorUnavailable, PolicyFileError) as err:
         raise UserError(str(err)) from None
     describe = trainer.env.describe()
@@ -183,8 +177,6 @@ def run(args: argparse.Namespace) -> int:
     conv = None
     train_csv = out / "train.csv"
     if train_csv.exists():
-        import csv
-
         with train_csv.open(newline="") as f:
             rows = list(csv.DictReader(f))
         if rows:

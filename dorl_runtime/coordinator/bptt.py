@@ -158,11 +158,18 @@ class SegmentedObs:
     jrstd: torch.Tensor  # (T, E)
 
     @classmethod
-    def build(cls, obs: np.ndarray, static_dims: int, n_ids: int, eps: float) -> "SegmentedObs":
+    def build(cls, obs: np.ndarray, static_dims: int, n_ids: int, eps: float,
+              mask: np.ndarray | None = None, dones: np.ndarray | None = None) -> "SegmentedObs":
+        """`mask` (T, E, U) marks the steps that count (0: a padded step) and `dones` (T, E) the
+        episode ends; padded steps then take their static columns from a counted step
+        (`_padded_static_sources`), so they open no segment of their own."""
         T, E, U, D = obs.shape
         Ds = int(static_dims)
         x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
         st = x[..., :Ds]
+        if mask is not None and Ds:
+            src = torch.from_numpy(_padded_static_sources(mask, dones))
+            st = torch.gather(st, 0, src[..., None].expand(T, E, U, Ds))
         new = torch.ones((T, E, U), dtype=torch.bool)
         if Ds:
             new[1:] = (st[1:] != st[:-1]).any(-1)
@@ -196,6 +203,30 @@ class SegmentedObs:
         )
 
 
+def _padded_static_sources(mask: np.ndarray, dones: np.ndarray | None) -> np.ndarray:
+    """(T, E, U) int64: the step whose static columns each step uses. A run of padded steps
+    takes them from the counted step after it, or, when the run ends its episode, from the one
+    before it — which is what the padded steps of a real rollout already hold (a period that ends
+    early shows the next period's observation, the last one keeps its own). Padded steps count
+    for nothing, but which segments exist sets the shapes of the products, and BLAS rounding
+    depends on shapes: without this a padded step's content could move a counted gradient in
+    its last bits."""
+    padded = np.asarray(mask) == 0
+    T = padded.shape[0]
+    ends = np.zeros(padded.shape[:2], dtype=bool) if dones is None else np.asarray(dones, dtype=bool).copy()
+    ends[-1] = True
+    src = np.broadcast_to(np.arange(T)[:, None, None], padded.shape).copy()
+    reaches_end = np.zeros_like(padded)
+    reaches_end[-1] = padded[-1]
+    for t in range(T - 2, -1, -1):
+        reaches_end[t] = padded[t] & (ends[t][:, None] | reaches_end[t + 1])
+    for t in range(1, T):
+        src[t] = np.where(reaches_end[t], src[t - 1], src[t])
+    for t in range(T - 2, -1, -1):
+        src[t] = np.where(padded[t] & ~reaches_end[t], src[t + 1], src[t])
+    return src
+
+
 @dataclass
 class Rows:
     """The inputs of some rows (agent steps or swarm steps) of a `SegmentedObs`, gathered once
@@ -215,14 +246,14 @@ def _rows(seg, static, dyn, rstd, idx) -> Rows:
     return Rows(tuple(s.shape), static[used], inv.reshape(-1), d.reshape(-1, d.shape[-1]), rstd[idx])
 
 
-def agent_rows(so: SegmentedObs, tt, ee, uu) -> Rows:
-    """The agent steps (tt, ee, uu), index tensors of one shape."""
-    return _rows(so.seg, so.static, so.dyn, so.rstd, (tt, ee, uu))
+def agent_rows(so: SegmentedObs, times, envs, agents) -> Rows:
+    """The agent steps (time, env, agent), index tensors of one shape."""
+    return _rows(so.seg, so.static, so.dyn, so.rstd, (times, envs, agents))
 
 
-def swarm_rows(so: SegmentedObs, tt, ee) -> Rows:
-    """The swarm steps (tt, ee): the joint observations."""
-    return _rows(so.jseg, so.jstatic, so.jdyn, so.jrstd, (tt, ee))
+def swarm_rows(so: SegmentedObs, times, envs) -> Rows:
+    """The swarm steps (time, env): the joint observations."""
+    return _rows(so.jseg, so.jstatic, so.jdyn, so.jrstd, (times, envs))
 
 
 def _segmented_linear(weight, bias, norm, Ds, rows: Rows):
@@ -293,9 +324,10 @@ def critic_values(critic: CentralCritic, so: SegmentedObs, Ds: int, chunk_length
     chunk by chunk (its loop is C++; no per-step Python)."""
     T, E, U = so.seg.shape
     col = torch.arange(E).repeat_interleave(U)
-    tt = torch.arange(T)[:, None].expand(T, E * U)
-    x = critic_inputs(critic, agent_rows(so, tt, col[None].expand(T, E * U), torch.arange(U).repeat(E)[None].expand(T, E * U)),
-                      swarm_rows(so, tt[:, ::U], torch.arange(E)[None].expand(T, E)), col, Ds)
+    times = torch.arange(T)[:, None].expand(T, E * U)
+    agents = torch.arange(U).repeat(E)[None].expand(T, E * U)
+    x = critic_inputs(critic, agent_rows(so, times, col[None].expand(T, E * U), agents),
+                      swarm_rows(so, times[:, ::U], torch.arange(E)[None].expand(T, E)), col, Ds)
     h = critic.initial_state(E * U)
     states = torch.zeros(T, critic.layers, E * U, critic.hidden)
     ys = []

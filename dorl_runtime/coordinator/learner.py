@@ -62,20 +62,20 @@ def _one_thread(fn):
 class _Packed:
     """One packed minibatch of the bptt kernel: Lp steps × N rows (chunk, agent)."""
 
-    tt: np.ndarray  # (Lp, B) time of each chunk step
-    ee: np.ndarray  # (Lp, B) env of each chunk
-    m: np.ndarray  # (Lp, B, U) step mask
+    times: np.ndarray  # (Lp, B) time of each chunk step
+    envs: np.ndarray  # (Lp, B) env of each chunk
+    step_mask: np.ndarray  # (Lp, B, U)
     perm: np.ndarray  # (N,) packed row → chunk·U + agent
     counts: list[int]  # rows still running at each step
-    pt: torch.Tensor  # (Lp, N) time, env, agent of each packed row step
-    pe: torch.Tensor
-    pu: torch.Tensor
+    row_times: torch.Tensor  # (Lp, N) time, env, agent of each packed row step
+    row_envs: torch.Tensor
+    row_agents: torch.Tensor
     rows: bptt.Rows  # the packed agent steps' inputs (actor, critic's own part)
-    jrows: bptt.Rows  # the chunks' swarm steps (Lp, B) (critic's joint part)
+    swarm_rows: bptt.Rows  # the chunks' swarm steps (Lp, B) (critic's joint part)
     col: torch.Tensor  # (N,) each packed row's chunk column
     mask: torch.Tensor  # (Lp, N)
-    ha0: torch.Tensor  # (layers, N, H) hidden states at the chunk starts
-    hc0: torch.Tensor
+    actor_h0: torch.Tensor  # (layers, N, H) hidden states at the chunk starts
+    critic_h0: torch.Tensor
 
 
 def resolve_kernel(cfg: LearnerConfig) -> str:
@@ -123,7 +123,7 @@ class PPOLearner:
 
     def fill_values(self, ro: Rollout) -> None:
         """The critic's values and hidden states of a rollout collected without the critic."""
-        so = bptt.SegmentedObs.build(ro.obs, self.obs_static_dims, self.critic.agent_ids, NORM_EPS)
+        so = bptt.SegmentedObs.build(ro.obs, self.obs_static_dims, self.critic.agent_ids, NORM_EPS, ro.mask, ro.dones)
         ro.values, ro.critic_h = bptt.critic_values(self.critic, so, self.obs_static_dims, self.cfg.chunk_length)
         ro.values = ro.values.astype(np.float32)
         ro.segmented = so
@@ -160,48 +160,51 @@ class PPOLearner:
             order = rng.permutation(len(chunks))
             for mb in np.array_split(order, n_mb):
                 e, s = chunks[mb, 0], chunks[mb, 1]
-                tt = s[None, :] + np.arange(L)[:, None]  # (L, B) time index, padded past T
-                valid = tt < T
-                tt = np.minimum(tt, T - 1)
-                ee = np.broadcast_to(e[None, :], tt.shape)
+                times = s[None, :] + np.arange(L)[:, None]  # (L, B) time index, padded past T
+                valid = times < T
+                times = np.minimum(times, T - 1)
+                envs = np.broadcast_to(e[None, :], times.shape)
                 mask_np = np.broadcast_to(valid[..., None], (L, len(mb), U)).astype(np.float32)
                 if ro.mask is not None:
-                    mask_np = mask_np * ro.mask[tt, ee]
+                    mask_np = mask_np * ro.mask[times, envs]
                 mask = torch.from_numpy(mask_np)
                 rows = (e[:, None] * U + np.arange(U)[None, :]).ravel()  # agent rows of the chunks' envs
-                ha0 = torch.from_numpy(ro.actor_h[s[:, None].repeat(U, 1).ravel(), :, rows].transpose(1, 0, 2).copy())
-                hc0 = torch.from_numpy(ro.critic_h[s[:, None].repeat(U, 1).ravel(), :, rows].transpose(1, 0, 2).copy())
-                ti, ei = torch.from_numpy(tt), torch.from_numpy(np.ascontiguousarray(ee))
-                obs = t_obs[ti, ei]
-                ret = returns[tt, ee]
+                starts_of_rows = s[:, None].repeat(U, 1).ravel()
+                actor_h0 = torch.from_numpy(ro.actor_h[starts_of_rows, :, rows].transpose(1, 0, 2).copy())
+                critic_h0 = torch.from_numpy(ro.critic_h[starts_of_rows, :, rows].transpose(1, 0, 2).copy())
+                t_times, t_envs = torch.from_numpy(times), torch.from_numpy(np.ascontiguousarray(envs))
+                obs = t_obs[t_times, t_envs]
+                ret = returns[times, envs]
                 # MAPPO updates ValueNorm per minibatch (real steps only)
                 real = valid if ro.mask is None or np.all(mask_np[valid] > 0) else mask_np > 0
                 self.norm = self.norm.update(ret[real])
                 target = torch.from_numpy(np.asarray(self.norm.normalize(ret), dtype=np.float32))
 
-                logits, _ = self.actor(obs, ha0)
+                logits, _ = self.actor(obs, actor_h0)
                 logp_all = torch.log_softmax(logits, dim=-1)
-                logp = logp_all.gather(-1, t_act[ti, ei][..., None])[..., 0]
-                pl, pstats = clipped_surrogate_loss(logp, t_logp[ti, ei], t_adv[ti, ei], cfg.clip, mask)
-                ent = categorical_entropy(logits, mask)
+                logp = logp_all.gather(-1, t_act[t_times, t_envs][..., None])[..., 0]
+                policy_loss, pstats = clipped_surrogate_loss(logp, t_logp[t_times, t_envs], t_adv[t_times, t_envs],
+                                                             cfg.clip, mask)
+                entropy = categorical_entropy(logits, mask)
                 self.actor_opt.zero_grad()
-                (pl - cfg.entropy_coef * ent).backward()
-                agn = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+                (policy_loss - cfg.entropy_coef * entropy).backward()
+                actor_grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
                 self.actor_opt.step()
 
-                values, _ = self.critic(obs, hc0)
-                vl = value_loss(values, t_val[ti, ei], target, cfg.clip, cfg.huber_delta, cfg.value_clip, mask)
+                values, _ = self.critic(obs, critic_h0)
+                critic_loss = value_loss(values, t_val[t_times, t_envs], target, cfg.clip, cfg.huber_delta,
+                                         cfg.value_clip, mask)
                 self.critic_opt.zero_grad()
-                (cfg.value_coef * vl).backward()
-                cgn = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+                (cfg.value_coef * critic_loss).backward()
+                critic_grad_norm = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
                 self.critic_opt.step()
 
                 for k, v in (
-                    ("policy_loss", pl.item()),
-                    ("value_loss", vl.item()),
-                    ("entropy", ent.item()),
-                    ("actor_grad_norm", float(agn)),
-                    ("critic_grad_norm", float(cgn)),
+                    ("policy_loss", policy_loss.item()),
+                    ("value_loss", critic_loss.item()),
+                    ("entropy", entropy.item()),
+                    ("actor_grad_norm", float(actor_grad_norm)),
+                    ("critic_grad_norm", float(critic_grad_norm)),
                     *pstats.items(),
                 ):
                     acc[k] = acc.get(k, 0.0) + v
@@ -231,7 +234,7 @@ class PPOLearner:
             adv = standardise(adv, mask=ro.mask)
         so = ro.segmented
         if so is None:
-            so = bptt.SegmentedObs.build(ro.obs, Ds, self.actor.agent_ids, NORM_EPS)
+            so = bptt.SegmentedObs.build(ro.obs, Ds, self.actor.agent_ids, NORM_EPS, ro.mask, ro.dones)
         batches = list(self._packed_minibatches(ro, so, rng))
         t_act = torch.from_numpy(ro.actions)
         t_logp = torch.from_numpy(ro.logp)
@@ -242,18 +245,19 @@ class PPOLearner:
         def actor_steps() -> list[dict[str, float]]:
             t0, out = time.perf_counter(), []
             for b in batches:
+                steps = (b.row_times, b.row_envs, b.row_agents)
                 gi = bptt.actor_gates(self.actor, b.rows, Ds)
-                y = bptt.gru_stack(self.actor.gru, gi, b.ha0, b.counts)[-1]
+                y = bptt.gru_stack(self.actor.gru, gi, b.actor_h0, b.counts)[-1]
                 logp_all = torch.log_softmax(self.actor.head(y), dim=-1)
-                logp = logp_all.gather(-1, t_act[b.pt, b.pe, b.pu][..., None])[..., 0]
-                pl, pstats = clipped_surrogate_loss(logp, t_logp[b.pt, b.pe, b.pu], t_adv[b.pt, b.pe, b.pu],
-                                                    cfg.clip, b.mask)
-                ent = masked_mean(-(logp_all.exp() * logp_all).sum(-1), b.mask)  # = categorical_entropy(logits)
+                logp = logp_all.gather(-1, t_act[steps][..., None])[..., 0]
+                policy_loss, pstats = clipped_surrogate_loss(logp, t_logp[steps], t_adv[steps], cfg.clip, b.mask)
+                entropy = masked_mean(-(logp_all.exp() * logp_all).sum(-1), b.mask)  # = categorical_entropy(logits)
                 self.actor_opt.zero_grad()
-                (pl - cfg.entropy_coef * ent).backward()
-                agn = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+                (policy_loss - cfg.entropy_coef * entropy).backward()
+                actor_grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
                 self.actor_opt.step()
-                out.append({"policy_loss": pl.item(), "entropy": ent.item(), "actor_grad_norm": float(agn), **pstats})
+                out.append({"policy_loss": policy_loss.item(), "entropy": entropy.item(),
+                            "actor_grad_norm": float(actor_grad_norm), **pstats})
             seconds["actor_s"] = time.perf_counter() - t0
             return out
 
@@ -261,20 +265,22 @@ class PPOLearner:
             t0, out = time.perf_counter(), []
             gc = self.critic.gru
             for b in batches:
-                ret = returns[b.tt, b.ee]
-                self.norm = self.norm.update(ret[b.m > 0])  # MAPPO updates ValueNorm per minibatch
-                target = torch.from_numpy(np.asarray(self.norm.normalize(ret.reshape(len(b.tt), -1)[:, b.perm]),
+                ret = returns[b.times, b.envs]
+                self.norm = self.norm.update(ret[b.step_mask > 0])  # MAPPO updates ValueNorm per minibatch
+                target = torch.from_numpy(np.asarray(self.norm.normalize(ret.reshape(len(b.times), -1)[:, b.perm]),
                                                      dtype=np.float32))
-                x = bptt.critic_inputs(self.critic, b.rows, b.jrows, b.col, Ds)
+                x = bptt.critic_inputs(self.critic, b.rows, b.swarm_rows, b.col, Ds)
                 Lp, N = x.shape[:2]
                 gi = torch.addmm(gc.bias_ih_l0, x.reshape(Lp * N, H), gc.weight_ih_l0.t()).reshape(Lp, N, 3 * H)
-                values = self.critic.head(bptt.gru_stack(gc, gi, b.hc0, b.counts)[-1])[..., 0]
-                vl = value_loss(values, t_val[b.pt, b.pe, b.pu], target, cfg.clip, cfg.huber_delta, cfg.value_clip, b.mask)
+                values = self.critic.head(bptt.gru_stack(gc, gi, b.critic_h0, b.counts)[-1])[..., 0]
+                steps = (b.row_times, b.row_envs, b.row_agents)
+                critic_loss = value_loss(values, t_val[steps], target, cfg.clip, cfg.huber_delta, cfg.value_clip,
+                                         b.mask)
                 self.critic_opt.zero_grad()
-                (cfg.value_coef * vl).backward()
-                cgn = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+                (cfg.value_coef * critic_loss).backward()
+                critic_grad_norm = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
                 self.critic_opt.step()
-                out.append({"value_loss": vl.item(), "critic_grad_norm": float(cgn)})
+                out.append({"value_loss": critic_loss.item(), "critic_grad_norm": float(critic_grad_norm)})
             seconds["critic_s"] = time.perf_counter() - t0
             return out
 
@@ -314,7 +320,7 @@ class PPOLearner:
         its rows (chunk, agent) sorted by length = last real step + 1, rows without one dropped."""
         cfg = self.cfg
         T, E, U = ro.rewards.shape
-        step_mask = np.ones((T, E, U), dtype=np.float32) if ro.mask is None else ro.mask.astype(np.float32)
+        rollout_mask = np.ones((T, E, U), dtype=np.float32) if ro.mask is None else ro.mask.astype(np.float32)
         starts = chunk_starts(T, cfg.chunk_length)
         L = min(cfg.chunk_length, T)
         chunks = np.array([(e, s) for e in range(E) for s in starts], dtype=np.int64)
@@ -324,33 +330,33 @@ class PPOLearner:
             for mb in np.array_split(order, n_mb):
                 e, s = chunks[mb, 0], chunks[mb, 1]
                 B = len(mb)
-                tt = s[None, :] + np.arange(L)[:, None]  # (L, B) time index, padded past T
-                valid = tt < T
-                tt = np.minimum(tt, T - 1)
-                ee = np.ascontiguousarray(np.broadcast_to(e[None, :], tt.shape))
-                m = valid[..., None] * step_mask[tt, ee]  # (L, B, U)
-                real = m.reshape(L, B * U) > 0
+                times = s[None, :] + np.arange(L)[:, None]  # (L, B) time index, padded past T
+                valid = times < T
+                times = np.minimum(times, T - 1)
+                envs = np.ascontiguousarray(np.broadcast_to(e[None, :], times.shape))
+                step_mask = valid[..., None] * rollout_mask[times, envs]  # (L, B, U)
+                real = step_mask.reshape(L, B * U) > 0
                 length = np.where(real.any(0), L - np.argmax(real[::-1], 0), 0)
                 perm = np.argsort(-length, kind="stable")
                 perm = perm[length[perm] > 0]
                 if len(perm) == 0:
                     continue
                 Lp = int(length[perm[0]])
-                col, uu = perm // U, perm % U  # each packed row's chunk (column) and agent
-                tt, ee, m = tt[:Lp], ee[:Lp], m[:Lp]
-                rows = e[col] * U + uu  # the packed rows' rows in the rollout
-                pt, pe = torch.from_numpy(tt[:, col]), torch.from_numpy(ee[:, col])
-                pu = torch.from_numpy(uu)[None, :].expand(Lp, len(perm))
+                col, agents = perm // U, perm % U  # each packed row's chunk (column) and agent
+                times, envs, step_mask = times[:Lp], envs[:Lp], step_mask[:Lp]
+                rows = e[col] * U + agents  # the packed rows' rows in the rollout
+                row_times, row_envs = torch.from_numpy(times[:, col]), torch.from_numpy(envs[:, col])
+                row_agents = torch.from_numpy(agents)[None, :].expand(Lp, len(perm))
                 yield _Packed(
-                    tt=tt, ee=ee, m=m, perm=perm,
+                    times=times, envs=envs, step_mask=step_mask, perm=perm,
                     counts=[int((length[perm] > t).sum()) for t in range(Lp)],
-                    pt=pt, pe=pe, pu=pu,
-                    rows=bptt.agent_rows(so, pt, pe, pu),
-                    jrows=bptt.swarm_rows(so, torch.from_numpy(tt), torch.from_numpy(ee)),
+                    row_times=row_times, row_envs=row_envs, row_agents=row_agents,
+                    rows=bptt.agent_rows(so, row_times, row_envs, row_agents),
+                    swarm_rows=bptt.swarm_rows(so, torch.from_numpy(times), torch.from_numpy(envs)),
                     col=torch.from_numpy(col),
-                    mask=torch.from_numpy(np.ascontiguousarray(m.reshape(Lp, B * U)[:, perm])),
-                    ha0=torch.from_numpy(ro.actor_h[s[col], :, rows].transpose(1, 0, 2).copy()),
-                    hc0=torch.from_numpy(ro.critic_h[s[col], :, rows].transpose(1, 0, 2).copy()),
+                    mask=torch.from_numpy(np.ascontiguousarray(step_mask.reshape(Lp, B * U)[:, perm])),
+                    actor_h0=torch.from_numpy(ro.actor_h[s[col], :, rows].transpose(1, 0, 2).copy()),
+                    critic_h0=torch.from_numpy(ro.critic_h[s[col], :, rows].transpose(1, 0, 2).copy()),
                 )
 
     # -- state ----------------------------------------------------------------------------------

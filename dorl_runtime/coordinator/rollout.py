@@ -1,5 +1,5 @@
 """Collecting experience: one batched policy call per step over a `VecMultiAgentEnv`
-(`dorl_runtime.coordinator.vecenv`), into a time-major `Rollout`."""
+(`dorl_runtime.env.vecenv`), into a time-major `Rollout`."""
 
 from __future__ import annotations
 
@@ -12,13 +12,7 @@ import numpy as np
 import torch
 
 from dorl_runtime.coordinator.numpy_policy import sample_actions, softmax
-from dorl_runtime.coordinator.vecenv import (  # noqa: F401  (re-exported: the trainer's interface)
-    VecMultiAgentEnv,
-    VecStep,
-    WorkerError,
-    WorldVecEnv,
-    episode_seed,
-)
+from dorl_runtime.env.vecenv import VecMultiAgentEnv
 
 
 # -- collection -------------------------------------------------------------------------------

@@ -34,8 +34,9 @@ from dorl_runtime.coordinator.learner import PPOLearner
 from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.coordinator.numpy_policy import NumpyPolicy
 from dorl_runtime.coordinator.policy import export_policy
-from dorl_runtime.coordinator.rollout import VecMultiAgentEnv, collect, episode_seed
+from dorl_runtime.coordinator.rollout import collect
 from dorl_runtime.env.metrics import METRIC_NAMES
+from dorl_runtime.env.vecenv import VecMultiAgentEnv, episode_seed
 from dorl_runtime.logs import get_logger
 
 CHECKPOINT_FORMAT = "dorl-train-checkpoint"
@@ -240,6 +241,7 @@ class Trainer:
     def _tb_writer(self):
         if self._tb is None and self._tensorboard and self.out is not None:
             try:
+                # tensorboard: optional, and ~0.3 s of import paid only by a run that logs events
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:  # tensorboard is optional; the CSV logs carry everything
                 self._tensorboard = False

@@ -1,9 +1,11 @@
-"""Baselines that need no learning (SPEC §4)."""
+"""What the baselines that need no learning do in the world (SPEC §4): Greedy's plans and the
+EPOS baseline's random directions (their evaluations: `methods.greedy`, `methods.epos`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from dorl_runtime.env.grid import N_ACTIONS
 from dorl_runtime.env.world import Execution, World
 
 
@@ -49,6 +51,4 @@ def greedy_execution(world: World) -> Execution:
 
 def random_directions(world: World, rng: np.random.Generator) -> np.ndarray:
     """One uniformly random direction per drone (the EPOS baseline's long-term 'strategy')."""
-    from dorl_runtime.env.grid import N_ACTIONS
-
     return rng.integers(0, N_ACTIONS, size=world.U)

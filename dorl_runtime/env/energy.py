@@ -43,7 +43,7 @@ def induced_velocity(cfg: EnergyConfig) -> float:
     def f(vi: float) -> float:
         return vi * math.sqrt(vc * vc + (vs + vi) ** 2) - k
 
-    from scipy.optimize import brentq  # lazy: keeps scipy out of processes that never solve it
+    from scipy.optimize import brentq  # scipy.optimize: 0.7 s of import; `dorl` loads env for every command
 
     hi = 1.0
     while f(hi) < 0:

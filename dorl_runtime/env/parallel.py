@@ -2,7 +2,9 @@
 
 Each step is one period: every drone gives a flying direction (Discrete(9)); the plan selector
 chooses one plan per drone within that direction's group; the plans are flown against the true
-V. The selector defaults to EPOS (`dorl_runtime.epos.selector.EposSelector`). Rewards are r_u = Eff + Acc − E_u against the prediction V̂; `infos[agent]` carries every
+V. The selector is the caller's: EPOS (`EposSelector.from_config(cfg.epos)`) is the real one,
+and it is handed in because `epos` builds on `env`, never the other way round. Rewards are
+r_u = Eff + Acc − E_u against the prediction V̂; `infos[agent]` carries every
 metric of the period (against the true V). An episode is `periods` consecutive periods of the
 configured split (train: the first 80 % of the testbed, eval: the last 20 %); it ends by
 truncation after the last period.
@@ -26,17 +28,7 @@ from dorl_runtime.env.world import PeriodOutcome, World
 class DroneSensingEnv(ParallelEnv):
     metadata = {"name": "dorl_drone_sensing_v0", "render_modes": []}
 
-    def __init__(
-        self,
-        cfg: ScenarioConfig,
-        values: np.ndarray,
-        selector: PlanSelector | None = None,
-    ) -> None:
-        if selector is None:
-            # EPOS is the real selector (SPEC §3); imported here because epos builds on env.
-            from dorl_runtime.epos.selector import EposSelector
-
-            selector = EposSelector.from_config(cfg.epos)
+    def __init__(self, cfg: ScenarioConfig, values: np.ndarray, selector: PlanSelector) -> None:
         self.world = World(cfg, values, selector)
         self.possible_agents = [f"drone_{u}" for u in range(cfg.drones)]
         self.agents: list[str] = []

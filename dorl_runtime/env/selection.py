@@ -1,8 +1,10 @@
 """The seam between the world model and plan selection.
 
 Each period, every drone offers the plans of the direction group it chose; a `PlanSelector`
-picks one plan per drone. The real selector is EPOS (`dorl_runtime.epos.selector`); the simple
-selectors here serve tests and baselines and define what a selector must do.
+picks one plan per drone. The real selector is EPOS (`dorl_runtime.epos.selector`), which plugs
+in from the epos side (nothing in env imports epos); the simple selectors here serve tests and
+baselines and define what a selector must do, and `TimedSelector` wraps any selector to add up
+the time spent selecting.
 
 Plans are 0/1 vectors over the flattened N×S grid (index n·S + s) with few ones, so they are
 passed sparsely: the flat indices of their ones.
@@ -10,6 +12,7 @@ passed sparsely: the flat indices of their ones.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -137,3 +140,20 @@ class SequentialGreedySelector:
             chosen.append(best)
             np.add.at(running, cand.plan(best), 1.0)
         return SelectionResult(tuple(chosen))
+
+
+class TimedSelector:
+    """Wraps a selector and adds up the seconds spent selecting (for the time breakdown)."""
+
+    def __init__(self, inner: PlanSelector) -> None:
+        self.inner = inner
+        self.seconds = 0.0
+        self.calls = 0
+
+    def select(self, candidates: Sequence[CandidatePlans], goal: np.ndarray, *, seed: int) -> SelectionResult:
+        t = time.perf_counter()
+        try:
+            return self.inner.select(candidates, goal, seed=seed)
+        finally:
+            self.seconds += time.perf_counter() - t
+            self.calls += 1

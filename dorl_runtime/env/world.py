@@ -19,7 +19,7 @@ from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.energy import PowerModel
 from dorl_runtime.env.grid import N_ACTIONS, Grid
 from dorl_runtime.env.metrics import PeriodMetrics, drone_rewards, energy_per_station, period_metrics
-from dorl_runtime.env.plans import PlanBook, PlanGenerator
+from dorl_runtime.env.plan_generation import PlanBook, PlanGenerator
 from dorl_runtime.env.prediction import Predictor, fit_ols, threshold, update_target
 from dorl_runtime.env.selection import PlanSelector, SelectionResult
 

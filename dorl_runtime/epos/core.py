@@ -23,13 +23,17 @@ from collections.abc import Sequence
 import numpy as np
 
 from dorl_runtime.epos.costs import GlobalCost, local_costs
-from dorl_runtime.epos.kernels import PlanBatch, reservoir_argmin, score_combinations, score_plans
+from dorl_runtime.epos.kernels import (
+    PlanBatch, Responses, StopRule, Weights, accept_children, accepted_children, children_objective,
+    plan_objective, reservoir_argmin, subtree_response,
+)
 from dorl_runtime.epos.messages import (
     CancelTimer, Deliver, Down, Effect, Event, Finished, GlobalResponse, MembershipChanged, Message,
     Phase, PlanSelected, Rejected, Send, SetTimer, Stalled, Start, TimerFired, TimerKey, Up,
 )
 from dorl_runtime.epos.plans import PlanSet
-from dorl_runtime.epos.problem import EposConfig
+from dorl_runtime.epos.problem import EposConfig, decision_model
+from dorl_runtime.epos.rng import agent_rng
 from dorl_runtime.epos.tree import TreeView, view_of
 
 _MAX_BUFFERED = 256  # messages held for a later iteration or view before the oldest is dropped
@@ -61,10 +65,8 @@ class EposAgent:
         self._cfg = config
         self._model = model
         self._rng = rng
-        self._local = local_costs(config.local_cost, plans.costs)
-        self._batch = PlanBatch.single(plans, self._local, model)
-        self._alpha = np.array([float(alpha)])
-        self._beta = np.array([float(beta)])
+        self._batch = PlanBatch.single(plans, local_costs(config.local_cost, plans.costs), model)
+        self._weights = Weights.of([float(alpha)], [float(beta)])
         self.run = int(run)
         self.epoch = int(epoch)
         view = view_of(self.id, members, config.children)
@@ -77,8 +79,6 @@ class EposAgent:
         self._buffer: list[Message] = []
         self._last_up: Up | None = None
         self._last_down: dict[int, Down] = {}
-        self._last_cost: float | None = None
-        self._unchanged = 0
         self.selected = -1
         self._reset_view_state()
 
@@ -103,7 +103,7 @@ class EposAgent:
     @property
     def global_response(self) -> np.ndarray:
         """The last global response this agent received (zeros before the first)."""
-        return self._G
+        return self._global.vec
 
     # `iteration` (a plain attribute, part of the contract): the iteration in progress, or the
     # next one to begin. A view change should resume at the minimum of the survivors' values so
@@ -119,9 +119,6 @@ class EposAgent:
         `all_sparse` says whether every agent holds sparse plans (default: this agent's own
         kind), which with `config.arithmetic` decides the cost model all agents must share.
         """
-        from dorl_runtime.epos.problem import decision_model
-        from dorl_runtime.epos.rng import agent_rng
-
         ids = tuple(int(i) for i in ids)
         alpha, beta = config.weights(len(ids))
         i = ids.index(int(agent_id))
@@ -133,39 +130,29 @@ class EposAgent:
 
     def _reset_view_state(self) -> None:
         """Forget everything learnt under the previous view (reference: `reset()`)."""
-        dim = self._plans.dim
+        dim, k = self._plans.dim, len(self.view.children)
         self._fresh = True  # the first iteration of a view: no global knowledge
         self._n = 0  # agents in the tree as this agent knows it: its subtree's, until the first top-down
         self._subtree = 0  # agents in this agent's subtree
-        self._G = np.zeros(dim)
-        self._gd = self._gq = 0.0
-        self._A = np.zeros(dim)
-        self._prev_A = np.zeros(dim)
-        self._ad = self._aq = self._prev_ad = self._prev_aq = 0.0
-        self._sub: list[np.ndarray] = []
-        self._sub_d: list[float] = []
-        self._sub_q: list[float] = []
-        self._prev_sub: list[np.ndarray] = []
-        self._prev_sub_d: list[float] = []
-        self._prev_sub_q: list[float] = []
+        self._global = Responses(np.zeros(dim), np.zeros(2))  # the last global response and its local sums
+        # a batch of one, as the shared kernels take it: the children's responses as held (1, k)
+        # and their sum A (1,), each this iteration's and the previous one's
+        self._held = self._prev_held = Responses(np.zeros((1, k, dim)), np.zeros((1, k, 2)))
+        self._no_children = Responses.zeros(1, dim)  # a leaf's A; shared, since nobody writes to it
+        self._agg = self._prev_agg = self._no_children
         self._approvals: list[bool] = []
         self._prev_sel = -1  # the zero plan, local cost 0
         self._warm = False
         self._inbox: dict[int, Up] = {}
         self._last_up = None
         self._last_down = {}
-        self._last_cost = None
-        self._unchanged = 0
+        self._stop = StopRule(self._cfg, self._model)
 
     def _roll(self) -> None:
         """What this iteration produced becomes 'previous' (reference: `initIteration()`)."""
         self._prev_sel = self.selected
-        self._prev_A, self._A = self._A, np.zeros(self._plans.dim)
-        self._prev_sub, self._sub = self._sub, []
-        self._prev_sub_d, self._sub_d = self._sub_d, []
-        self._prev_sub_q, self._sub_q = self._sub_q, []
-        self._prev_ad, self._prev_aq = self._ad, self._aq
-        self._ad = self._aq = 0.0
+        self._prev_held, self._prev_agg = self._held, self._agg
+        self._agg = self._no_children  # until the children report
         self._approvals = []
 
     # --- iteration flow -----------------------------------------------------------------------
@@ -187,15 +174,14 @@ class EposAgent:
         self._inbox = {}
         if self._fresh:
             self._subtree = self._n = 1 + sum(m.subtree_size for m in msgs)
-        self._choose_children(msgs)
+        if msgs:
+            self._choose_children(msgs)
         if not (self._fresh and self._warm and self.selected >= 0):
             self._choose_plan()  # a warm view's first iteration re-sends the kept plans instead
-        response = self._A.copy()
-        self._plans.add_to(response, self.selected)
-        own = float(self._local[self.selected])
-        dsum, dsq = self._ad + own, self._aq + own * own
+        sent = subtree_response(self._batch, np.array([self.selected]), self._agg)
+        response, (dsum, dsq) = sent.vec[0], sent.local[0].tolist()
         if self.view.is_root:
-            final = self._root_decides_final(response)
+            final = self._stop.is_final(self.iteration, response)
             down = Down(self.run, self.epoch, self.iteration, self.id, self._n, True, final, response, dsum, dsq)
             self._go_down(down, out)
             return
@@ -207,77 +193,31 @@ class EposAgent:
         self._replay(out)
 
     def _choose_children(self, msgs: list[Up]) -> None:
-        k = len(msgs)
-        new = [m.response for m in msgs]
-        new_d = [m.dsum for m in msgs]
-        new_q = [m.dsq for m in msgs]
-        if self._fresh or k == 0:
-            approvals = [True] * k
+        new = Responses(np.stack([m.response for m in msgs])[None], np.array([[(m.dsum, m.dsq) for m in msgs]]))
+        if self._fresh:
+            take = np.ones((1, len(msgs)), dtype=bool)
+            prev = new  # nothing held yet: every child's response is taken
         else:
-            others = self._G.copy()
-            others_d, others_q = self._gd, self._gq
-            for j in range(k):
-                others -= self._prev_sub[j]
-                others_d -= self._prev_sub_d[j]
-                others_q -= self._prev_sub_q[j]
-            obj = score_combinations(
-                self._model, others[None], np.stack(self._prev_sub)[None], np.stack(new)[None],
-                np.array([others_d]), np.array([others_q]),
-                np.array([self._prev_sub_d]), np.array([new_d]), np.array([self._prev_sub_q]), np.array([new_q]),
-                np.array([float(self._n)]), self._alpha, self._beta,
-            )
+            prev = self._prev_held
+            obj = children_objective(self._model, self._global, prev, new, np.array([float(self._n)]), self._weights)
             choice = reservoir_argmin(obj[0], self._rng)
-            approvals = [bool((choice >> j) & 1) for j in range(k)]
-        self._approvals = approvals
-        self._sub, self._sub_d, self._sub_q = [], [], []
-        self._A = np.zeros(self._plans.dim)
-        self._ad = self._aq = 0.0
-        for j in range(k):
-            keep_new = approvals[j]
-            s = new[j] if keep_new else self._prev_sub[j]
-            d = new_d[j] if keep_new else self._prev_sub_d[j]
-            q = new_q[j] if keep_new else self._prev_sub_q[j]
-            self._sub.append(s)
-            self._sub_d.append(d)
-            self._sub_q.append(q)
-            self._A += s
-            self._ad += d
-            self._aq += q
+            take = accepted_children(np.array([choice]), len(msgs))
+        self._approvals = [bool(t) for t in take[0]]
+        self._held, self._agg = accept_children(take, prev, new)
 
     def _choose_plan(self) -> None:
-        base = self._G.copy()
-        if self._prev_sel >= 0:
-            self._plans.add_to(base, self._prev_sel, -1.0)
-        base -= self._prev_A
-        base += self._A
-        prev_own = float(self._local[self._prev_sel]) if self._prev_sel >= 0 else 0.0
-        cur_d = self._gd - self._prev_ad + self._ad - prev_own
-        cur_q = self._gq - self._prev_aq + self._aq - prev_own * prev_own
-        obj = score_plans(self._model, base[None], self._batch, np.array([cur_d]), np.array([cur_q]),
-                          np.array([float(self._n)]), self._alpha, self._beta)
+        obj = plan_objective(self._model, self._batch, self._global, np.array([self._prev_sel]), self._prev_agg,
+                             self._agg, np.array([float(self._n)]), self._weights)
         self.selected = reservoir_argmin(obj[0], self._rng)
-
-    def _root_decides_final(self, response: np.ndarray) -> bool:
-        if self.iteration + 1 >= self._cfg.iterations:
-            return True
-        if self._cfg.converge_after is None:
-            return False
-        cost = float(self._model(response))
-        self._unchanged = self._unchanged + 1 if cost == self._last_cost else 0
-        self._last_cost = cost
-        return self._unchanged >= self._cfg.converge_after
 
     def _go_down(self, msg: Down, out: list[Effect]) -> None:
         self._disarm(out)
         if not self.view.is_root:
             self._n = msg.agents
-        self._G = msg.response
-        self._gd, self._gq = msg.dsum, msg.dsq
+        self._global = Responses(msg.response, np.array([msg.dsum, msg.dsq]))
         if not msg.approved and self._prev_sel >= 0:
             self.selected = self._prev_sel
-            self._A = self._prev_A
-            self._sub, self._sub_d, self._sub_q = list(self._prev_sub), list(self._prev_sub_d), list(self._prev_sub_q)
-            self._ad, self._aq = self._prev_ad, self._prev_aq
+            self._held, self._agg = self._prev_held, self._prev_agg
             self._approvals = [False] * len(self._approvals)
         for child, ok in zip(self.view.children, self._approvals):
             down = Down(self.run, self.epoch, self.iteration, self.id, self._n, ok, msg.final,

@@ -1,9 +1,12 @@
-"""Read an I-EPOS dataset folder: `agent_<i>.plans` files and one `*.target` file.
+"""The I-EPOS dataset folder format: `agent_<i>.plans` files and one `*.target` file.
 
 A plans file has one plan per line, `cost:v0,v1,...` (the cost is the plan's score: its
 discomfort or energy); a target file has the goal as one comma-separated line. Agent ids are the
 `<i>` of the file names; plan indices are line positions (blank lines are skipped, not counted).
 Every problem is refused with the file and, where there is one, the line.
+
+This module is the format's only home: whoever lists a folder's agents, finds one agent's file
+or writes a dataset (`write_dataset`) goes through it.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import math
 import re
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +54,43 @@ class EposDataset:
         make = PlanSet.from_dense_auto if sparse else PlanSet.from_dense
         plans = tuple(make(v, c) for v, c in zip(self.values, self.costs))
         return EposProblem(plans=plans, goal=self.target, ids=self.ids)
+
+
+def agent_files(folder: str | Path) -> list[tuple[int, Path]]:
+    """(agent id, plans file) of every `agent_<i>.plans` in the folder, by id; other names are not agents."""
+    found = ((int(m.group(1)), p) for p in Path(folder).iterdir() if (m := _AGENT_FILE.match(p.name)))
+    return sorted(found, key=lambda t: t[0])
+
+
+def agent_ids(folder: str | Path) -> tuple[int, ...]:
+    return tuple(aid for aid, _ in agent_files(folder))
+
+
+def plans_path(folder: str | Path, agent: int) -> Path:
+    return Path(folder) / f"agent_{agent}.plans"
+
+
+def write_dataset(folder: str | Path, plans: Mapping[int, tuple[np.ndarray, np.ndarray]],
+                  goal: np.ndarray | None = None, target_name: str = "goal.target") -> Path:
+    """Write {agent id: (values (L, dim), costs (L,))} and the goal as a dataset `read_dataset` reads back.
+
+    Integral values are written as integers (drone plans are counts), others as Python floats,
+    so the numbers read back are the numbers written.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for aid, (values, costs) in plans.items():
+        lines = [f"{float(c)!r}:{_format_numbers(row)}" for c, row in zip(costs, np.asarray(values))]
+        plans_path(folder, aid).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    if goal is not None:
+        (folder / target_name).write_text(_format_numbers(np.asarray(goal)) + "\n", encoding="utf-8")
+    return folder
+
+
+def _format_numbers(row: np.ndarray) -> str:
+    if np.all(row == np.round(row)):
+        return ",".join(str(int(x)) for x in row)
+    return ",".join(repr(float(x)) for x in row)
 
 
 def _parse_numbers(text: str, where: str, what: str) -> np.ndarray:
@@ -139,8 +180,7 @@ def read_dataset(folder: str | Path, *, max_plans: int | None = None, target: st
         raise DatasetError(f"{folder}: not a folder")
     if max_plans is not None and max_plans < 1:
         raise DatasetError(f"the plan limit must be >= 1, got {max_plans}")
-    files = sorted(((int(m.group(1)), p) for p in folder.iterdir() if (m := _AGENT_FILE.match(p.name))),
-                   key=lambda t: t[0])
+    files = agent_files(folder)
     if not files:
         raise DatasetError(f"{folder}: no agent_<i>.plans files")
     ids, values, costs = [], [], []

@@ -13,8 +13,15 @@ matrix product, gives the same bits. That freedom is what this path uses:
 - leaves need nothing from this iteration, so all of them decide in one batch up front, and
   the tree's positions are laid out so that every decision group is a contiguous block of rows.
 
-The local-cost sums are real numbers, so they are added in the cores' order. The result is the
-cores' result to the bit (tests compare them).
+The local-cost sums are real numbers, so they are added in the cores' order, by the shared
+kernels themselves (`combination_local_sums`, `plan_local_sums`, `PlanBatch.local`). The result is
+the cores' result to the bit (tests compare them).
+
+Why a second kernel for the response arithmetic: `kernels.children_objective` and
+`kernels.plan_objective` are the definition, and the generic path runs them as written; they
+build every combination's and every plan's full D-vector, which for drone plans (D = 1 920, a few
+dozen ones each) costs tens of times more than the moments. Each step below says which term of
+the definition it computes.
 """
 
 from __future__ import annotations
@@ -23,11 +30,14 @@ import time
 
 import numpy as np
 
-from dorl_runtime.epos.costs import GlobalCost, local_costs, objective
-from dorl_runtime.epos.kernels import PlanBatch, combination_bits, reservoir_argmin_rows
+from dorl_runtime.epos.costs import GlobalCost, local_costs
+from dorl_runtime.epos.kernels import (
+    PlanBatch, StopRule, Weights, accepted_children, combination_bits, combination_local_sums, plan_local_sums,
+    reservoir_argmin_rows, valid_combinations, weigh,
+)
 from dorl_runtime.epos.problem import EposConfig, EposProblem, EposResult
 from dorl_runtime.epos.rng import JavaRandomBank, agent_seed
-from dorl_runtime.epos.tree import order_members
+from dorl_runtime.epos.tree import Tree, order_members
 
 _SHORTCUT_LIMIT = float(2**40)  # squared errors below this stay distinct through /D and sqrt
 
@@ -35,18 +45,18 @@ _SHORTCUT_LIMIT = float(2**40)  # squared errors below this stay distinct throug
 class _Group:
     """Static tables of one decision group: the positions a..b−1, which decide together."""
 
-    def __init__(self, a: int, b: int, batch: PlanBatch, tree, k: int, dim: int, width: int, n_combos: int) -> None:
+    def __init__(self, a: int, b: int, batch: PlanBatch, tree: Tree, k: int, dim: int, width: int) -> None:
         u = tree.size
         self.a, self.b = a, b
         self.pos = np.arange(a, b)
         self.batch = batch
         self.rows = np.arange(b - a)
         self.ch = tree.children[a:b]  # (B, k), u where a child is missing
-        self.has = np.arange(k)[None, :] < tree.n_children[a:b][:, None]
+        self.has = tree.has_child[a:b]
         self.inner = bool(self.has.any())
         self.c0, self.c1 = min(k * a + 1, u), min(k * b + 1, u)  # the children, contiguous
         self.full = bool(self.has.all())
-        self.combo_pad = np.where(np.arange(n_combos)[None, :] < (1 << tree.n_children[a:b])[:, None], 0.0, np.inf)
+        self.combo_pad = np.where(valid_combinations(tree.n_children[a:b], k), 0.0, np.inf)
         # plan indices re-based onto rows of `width` columns; padding points at column `dim`, a
         # scratch column that gathers read as 0 and scatters may dirty
         idx = batch.flat_idx - (np.arange(b - a) * (dim + 1))[:, None, None]
@@ -56,9 +66,9 @@ class _Group:
 
 
 class SparseRun:
-    def __init__(self, problem: EposProblem, config: EposConfig) -> None:
-        from dorl_runtime.epos.fast import Tree
+    """The fast path's run for an integer problem; `run()` gives the cores' result."""
 
+    def __init__(self, problem: EposProblem, config: EposConfig) -> None:
         self.cfg = config
         self.model: GlobalCost = problem.model(config)
         if not self.model.integral or not problem.integral:
@@ -75,7 +85,6 @@ class SparseRun:
         alpha, beta = config.weights(self.u)
         self.alpha, self.beta = alpha[self.pidx], beta[self.pidx]
         self.weighted = bool(np.any(self.alpha > 0) or np.any(self.beta > 0))
-        self.any_alpha = bool(np.any(self.alpha > 0))
         self.bank = JavaRandomBank([agent_seed(config.seed, a) for a in self.order])
         self.goal = self.model.goal if self.model.goal is not None else np.zeros(self.dim)
         self.bits = combination_bits(self.k).astype(np.float64)  # (C, k)
@@ -88,8 +97,7 @@ class SparseRun:
             if a < b:
                 spans.append((a, b))
         self.groups = [
-            _Group(a, b, PlanBatch.build(plans[a:b], local[a:b], self.model), tree, self.k, self.dim, self.width,
-                   self.bits.shape[0])
+            _Group(a, b, PlanBatch.build(plans[a:b], local[a:b], self.model), tree, self.k, self.dim, self.width)
             for a, b in spans
         ]
         peak = max(float(np.abs(p.val).max()) for p in plans)
@@ -102,10 +110,10 @@ class SparseRun:
         self.shortcut = self.sq_form and not self.weighted
         for gr in self.groups:  # (Σp² − 2Σg·p)/2 per plan, folded once
             gr.half_plan_sq = 0.5 * (gr.batch.s2 - 2.0 * gr.batch.sw)
+            gr.weights = Weights.of(self.alpha[gr.a : gr.b], self.beta[gr.a : gr.b])
         self.lin_w = np.zeros((self.dim, 3))  # columns: 1, g, G (G refreshed each iteration)
         self.lin_w[:, 0] = 1.0
         self.lin_w[:, 1] = self.goal
-        self.slots = np.arange(self.k)[None, :]
         self.n_fresh = tree.subtree.astype(np.float64)
         self.n_full = np.full(self.u, float(self.u))
         self.all_kept = np.ones(self.u, dtype=bool)
@@ -137,7 +145,7 @@ class SparseRun:
         gd = gq = 0.0
         res = EposResult(engine="fast")
         history: tuple[list, list, list, list] = ([], [], [], [])  # G, Σ local, Σ local², selections
-        last_cost, unchanged = None, 0
+        stop = StopRule(self.cfg, model)
         for it in range(self.cfg.iterations):
             fresh = it == 0
             n = self.n_fresh if fresh else self.n_full
@@ -158,12 +166,7 @@ class SparseRun:
                 self._plans(gr, G, held_prev, agg, prev_agg, gd, gq, prev_sel, n, sel, new)
             # top-down: the root's response is global; subtrees not approved all the way revert
             G, gd, gq = new[0, :D].copy(), float(new[0, D + 1]), float(new[0, D + 2])
-            final = it + 1 >= self.cfg.iterations
-            if not final and self.cfg.converge_after is not None:
-                cost = float(model(G))
-                unchanged = unchanged + 1 if cost == last_cost else 0
-                last_cost = cost
-                final = unchanged >= self.cfg.converge_after
+            final = stop.is_final(it, G)
             kept = self.all_kept if fresh else appr_ext[self.path].all(axis=1)
             res.messages += 2 * (u - 1)
             if self.on_iteration is not None:  # before the reverts overwrite what was sent
@@ -183,7 +186,11 @@ class SparseRun:
         return res
 
     def _children(self, gr: _Group, held_prev, new, agg, prev_agg, gm, gd, gq, n, fresh) -> np.ndarray:
-        """Accept or keep each child's new response; fills agg for the group; returns the flags."""
+        """Accept or keep each child's new response; fills agg for the group; returns the flags.
+
+        `kernels.children_objective` and `accept_children`, with each combination's response
+        G_prev − Σ prev + Σ combination rewritten as G_prev + Σ_{j∈S} d_j (exact integers).
+        """
         D, k = self.dim, self.k
         if gr.full:
             B = gr.b - gr.a
@@ -210,7 +217,7 @@ class SparseRun:
             if self.weighted:
                 obj = self._weigh_combinations(gr, obj, nc, pc, gd, gq, n)
             choice = reservoir_argmin_rows(obj + gr.combo_pad, self.bank, gr.pos)
-            take = ((choice[:, None] >> self.slots) & 1).astype(bool) & gr.has
+            take = accepted_children(choice, k, gr.has)
         mine = agg[gr.a : gr.b]
         if fresh:
             mine[:, :D] = vec
@@ -232,19 +239,12 @@ class SparseRun:
         return np.sqrt(sq, out=sq)
 
     def _weigh_combinations(self, gr, obj, nc, pc, gd, gq, n):
-        D, g, size = self.dim, gr.pos, gr.b - gr.a
-        others_d, others_q = np.full(size, gd), np.full(size, gq)
-        combo_d, combo_q = np.zeros((size, self.bits.shape[0])), np.zeros((size, self.bits.shape[0]))
-        for j in range(self.k):  # the cores' order: G's sums minus each previous, then the combination
-            others_d -= pc[:, j, D + 1]
-            others_q -= pc[:, j, D + 2]
-            on = self.bits[None, :, j] > 0
-            combo_d += np.where(on, nc[:, j, D + 1][:, None], pc[:, j, D + 1][:, None])
-            combo_q += np.where(on, nc[:, j, D + 2][:, None], pc[:, j, D + 2][:, None])
-        return objective(obj, others_d[:, None] + combo_d, others_q[:, None] + combo_q,
-                         n[g][:, None], self.alpha[g][:, None], self.beta[g][:, None], any_alpha=self.any_alpha)
+        D = self.dim
+        local = combination_local_sums(np.array([gd, gq]), pc[:, :, D + 1 :], nc[:, :, D + 1 :])
+        return weigh(obj, local, n[gr.pos], gr.weights)
 
     def _plans(self, gr: _Group, G, held_prev, agg, prev_agg, gd, gq, prev_sel, n, sel, new) -> None:
+        """`kernels.plan_objective` and `subtree_response` for the group, from moments and gathers."""
         a, b, batch, rows, ext, D = gr.a, gr.b, gr.batch, gr.rows, gr.ext, self.dim
         mine = agg[a:b]
         base = ext[:, :D]
@@ -270,14 +270,9 @@ class SparseRun:
                 obj = self.model.from_moments(b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2,
                                               bg[:, None] + batch.sw)
             if self.weighted:
-                prev = prev_sel[a:b]
-                prev_own = np.where(prev >= 0, batch.local[rows, np.maximum(prev, 0)], 0.0)
-                cur_d = gd - prev_agg[a:b, D + 1] + mine[:, D + 1] - prev_own
-                cur_q = gq - prev_agg[a:b, D + 2] + mine[:, D + 2] - prev_own * prev_own
-                loc = batch.local
-                obj = objective(obj, cur_d[:, None] + loc, cur_q[:, None] + loc * loc,
-                                n[a:b][:, None], self.alpha[a:b][:, None], self.beta[a:b][:, None],
-                                any_alpha=self.any_alpha)
+                local = plan_local_sums(batch, prev_sel[a:b], np.array([gd, gq]), prev_agg[a:b, D + 1 :],
+                                        mine[:, D + 1 :])
+                obj = weigh(obj, local, n[a:b], gr.weights)
         if batch.valid is not None:
             obj = np.where(batch.valid, obj, np.inf)
         chosen = reservoir_argmin_rows(obj, self.bank, gr.pos)
@@ -285,6 +280,4 @@ class SparseRun:
         out = new[a:b]
         out[:, :D] = mine[:, :D]
         new.ravel()[gr.scatter_idx[rows, chosen]] += 1.0 if batch.val is None else batch.val[rows, chosen]
-        own = batch.local[rows, chosen]
-        out[:, D + 1] = mine[:, D + 1] + own
-        out[:, D + 2] = mine[:, D + 2] + own * own
+        np.add(mine[:, D + 1 :], batch.local[rows, chosen], out=out[:, D + 1 :])  # as `kernels.subtree_response`

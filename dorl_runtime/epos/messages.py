@@ -2,7 +2,7 @@
 
 Messages carry the run id, the membership epoch and the iteration, so a driver that resends or
 reorders, or survives a view change, can fence stale ones; only sums travel (privacy, SPEC §4).
-Vectors are read-only float64 arrays; the wire format (`wire.py`) sends them compactly.
+Vectors are float64 arrays that receivers only read; the wire format (`wire.py`) sends them compactly.
 """
 
 from __future__ import annotations
@@ -11,12 +11,6 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
-
-
-def frozen_vector(v: np.ndarray) -> np.ndarray:
-    out = np.array(v, dtype=np.float64, copy=True)
-    out.setflags(write=False)
-    return out
 
 
 # --- messages between agents -------------------------------------------------------------------

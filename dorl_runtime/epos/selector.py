@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dorl_runtime.env.selection import CandidatePlans, SelectionResult
+from dorl_runtime.epos.engine import run_cores
+from dorl_runtime.epos.fast import run_fast
 from dorl_runtime.epos.plans import PlanSet
 from dorl_runtime.epos.problem import EposConfig, EposProblem, EposResult
 
@@ -59,11 +61,7 @@ class EposSelector:
         problem = EposProblem(plans=plans, goal=np.asarray(goal, dtype=np.float64))
         cfg = self.config(seed)
         if self.engine == "cores":
-            from dorl_runtime.epos.engine import run_cores
-
             return run_cores(problem, cfg)
-        from dorl_runtime.epos.fast import run_fast
-
         return run_fast(problem, cfg, measure_bytes=self.measure_bytes)
 
     def select(self, candidates: Sequence[CandidatePlans], goal: np.ndarray, *, seed: int) -> SelectionResult:

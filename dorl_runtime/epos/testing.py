@@ -48,13 +48,6 @@ def separable_problem(agents: int, plans: int, cells: int = 3, *, seed: int = 0)
     return EposProblem(plans=tuple(sets), goal=rng.integers(0, 2, dim).astype(np.float64))
 
 
-def plan_sum(problem: EposProblem, selected) -> np.ndarray:
-    total = np.zeros(problem.dim)
-    for ps, l in zip(problem.plans, selected):
-        total += ps.vector(int(l))
-    return total
-
-
 def brute_force(problem: EposProblem, global_cost: str) -> tuple[float, tuple[int, ...]]:
     """The lowest global cost over every combination of plans (tiny problems only)."""
     count = int(np.prod([len(p) for p in problem.plans]))

@@ -12,6 +12,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True, slots=True)
 class TreeView:
@@ -89,3 +91,28 @@ def depth_levels(size: int, children: int = 2) -> list[range]:
         start += width
         width *= children
     return levels
+
+
+class Tree:
+    """The whole tree as arrays indexed by heap position, for the vectorised fast paths.
+
+    `children[p]` lists p's child positions, padded with `size`: the callers keep a zero row at
+    index `size`, so a missing child reads as an all-zero response.
+    """
+
+    def __init__(self, size: int, k: int) -> None:
+        self.size = size
+        self.children = np.full((size, k), size, dtype=np.int64)
+        self.n_children = np.zeros(size, dtype=np.int64)
+        for p in range(size):
+            cs = list(child_positions(p, size, k))
+            self.children[p, : len(cs)] = cs
+            self.n_children[p] = len(cs)
+        self.has_child = np.arange(k)[None, :] < self.n_children[:, None]  # (size, k): slot j is a real child
+        self.parent = np.array([-1] + [(p - 1) // k for p in range(1, size)], dtype=np.int64)
+        self.slot = np.array([-1] + [(p - 1) % k for p in range(1, size)], dtype=np.int64)
+        self.levels = [np.arange(r.start, r.stop) for r in depth_levels(size, k)]
+        sub = np.ones(size, dtype=np.int64)
+        for p in range(size - 1, 0, -1):
+            sub[self.parent[p]] += sub[p]
+        self.subtree = sub

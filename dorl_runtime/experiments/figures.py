@@ -13,28 +13,26 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dorl_runtime.env.metrics import METRIC_NAMES
-
-if TYPE_CHECKING:
-    from dorl_runtime.experiments.studies import StudyResult
+from dorl_runtime.experiments.results import StudyResult
 
 COLOURS = {"do-rl": "tab:red", "epos": "tab:blue", "mappo": "tab:green", "greedy": "tab:grey"}
 
 
 def _plt():
+    # matplotlib: ~1 s of import, paid only when a figure is drawn (not by `dorl demo --no-figures`)
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"): no display needed
 
     return plt
 
 
-def metrics_figure(res: "StudyResult", path: Path) -> Path:
+def metrics_figure(res: StudyResult, path: Path) -> Path:
     plt = _plt()
     xs = list(dict.fromkeys(s["x"] for s in res.summary))
     methods = list(dict.fromkeys(s["method"] for s in res.summary))
@@ -66,13 +64,13 @@ def _save(plt, fig, path: Path) -> Path:
     return path
 
 
-def _first_point(res: "StudyResult") -> tuple[object, list[str]]:
+def _first_point(res: StudyResult) -> tuple[object, list[str]]:
     """The study's first value of its parameter, and the methods run there (figures show it)."""
     first = res.summary[0]["x"] if res.summary else None
     return first, [m for (x, m) in res.episodes if x == first]
 
 
-def trajectories_figure(res: "StudyResult", path: Path, periods: int = 2) -> Path | None:
+def trajectories_figure(res: StudyResult, path: Path, periods: int = 2) -> Path | None:
     plt = _plt()
     first, methods = _first_point(res)
     if not methods:
@@ -101,7 +99,7 @@ def trajectories_figure(res: "StudyResult", path: Path, periods: int = 2) -> Pat
     return _save(plt, fig, path)
 
 
-def battery_figure(res: "StudyResult", path: Path) -> Path | None:
+def battery_figure(res: StudyResult, path: Path) -> Path | None:
     plt = _plt()
     first, methods = _first_point(res)
     if not methods:
@@ -122,7 +120,7 @@ def battery_figure(res: "StudyResult", path: Path) -> Path | None:
     return _save(plt, fig, path)
 
 
-def stations_figure(res: "StudyResult", path: Path) -> Path | None:
+def stations_figure(res: StudyResult, path: Path) -> Path | None:
     plt = _plt()
     first, methods = _first_point(res)
     if not methods:
@@ -183,7 +181,7 @@ def training_figure(run: Path, path: Path) -> Path | None:
     return _save(plt, fig, path)
 
 
-def study_figures(res: "StudyResult", out: Path) -> list[Path]:
+def study_figures(res: StudyResult, out: Path) -> list[Path]:
     name = res.study.name
     made = [metrics_figure(res, out / f"{name}.png"), trajectories_figure(res, out / f"{name}-trajectories.png"),
             battery_figure(res, out / f"{name}-battery.png"), stations_figure(res, out / f"{name}-stations.png")]

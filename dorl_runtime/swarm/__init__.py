@@ -1,6 +1,10 @@
 """Running a whole swarm on one machine: a router, N agent processes, fault plans, measurements.
 
-`orchestrator` starts and stops everything (`dorl swarm up`); `faults` reads seeded fault plans;
-`netns` puts agents on their own network namespaces when a plan cuts, slows or drops links;
-`wirebytes` reads what really crossed the network; `procs` owns every child process.
+`orchestrator.Swarm` brings a swarm up, runs it and stops it (`dorl swarm up`), from its parts:
+`processes` starts the router and the agents (through `children`, which owns every child process,
+and `netns`/`relay` when agents live on their own network namespaces); `observer` is the
+orchestrator's own session (reports in, commands out); `collector` turns one run's reports into
+a `report.RunReport`; `fault_injector` applies the run's faults, read from a seeded plan by
+`faults`; `wirebytes` reads what really crossed the network. `spec` says what the swarm is;
+`synthetic` and `scenario_dataset` write datasets for it.
 """

@@ -18,6 +18,8 @@ import secrets
 import subprocess
 from dataclasses import dataclass, field
 
+from dorl_runtime.swarm.wirebytes import iface_bytes
+
 _BASE = (10, 213)
 
 
@@ -204,7 +206,5 @@ class Topology:
 
     def link_bytes(self) -> dict[int, tuple[int, int]]:
         """{agent: (bytes router → agent, bytes agent → router)} from the router-side veths."""
-        from dorl_runtime.swarm.wirebytes import iface_bytes
-
         by_if = iface_bytes([l.router_if for l in self.links.values()], self.router_ns)
         return {a: by_if[l.router_if] for a, l in self.links.items() if l.router_if in by_if}

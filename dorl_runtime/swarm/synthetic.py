@@ -11,20 +11,19 @@ from pathlib import Path
 
 import numpy as np
 
+from dorl_runtime.epos.dataset import write_dataset
 
-def write_dataset(folder: str | Path, agents: int, plans: int = 8, dim: int = 64, ones: int = 6,
-                  seed: int = 0) -> Path:
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+
+def write_synthetic_dataset(folder: str | Path, agents: int, plans: int = 8, dim: int = 64, ones: int = 6,
+                            seed: int = 0) -> Path:
     rng = np.random.default_rng(seed)
+    by_agent = {}
     for a in range(agents):
-        lines = []
-        for _ in range(plans):
-            v = np.zeros(dim, dtype=np.int64)
-            v[rng.choice(dim, size=min(ones, dim), replace=False)] = 1
-            cost = round(float(rng.uniform(0.05, 0.75)), 6)
-            lines.append(f"{cost}:" + ",".join(str(int(x)) for x in v))
-        (folder / f"agent_{a}.plans").write_text("\n".join(lines) + "\n", encoding="utf-8")
+        values = np.zeros((plans, dim), dtype=np.int64)
+        costs = np.zeros(plans)
+        for l in range(plans):
+            values[l, rng.choice(dim, size=min(ones, dim), replace=False)] = 1
+            costs[l] = round(float(rng.uniform(0.05, 0.75)), 6)
+        by_agent[a] = (values, costs)
     goal = rng.poisson(agents * ones / dim, size=dim)
-    (folder / "goal.target").write_text(",".join(str(int(x)) for x in goal) + "\n", encoding="utf-8")
-    return folder
+    return write_dataset(folder, by_agent, goal, target_name="goal.target")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import re
 import subprocess
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 _PEER = re.compile(r"^\s*\d+\s+\d+\s+(\S+)\s+(\S+)")
@@ -72,6 +73,33 @@ class TcpMeter:
         sent = sum(self.last[p][0] - self.first.get(p, (0, 0))[0] for p in self.last)
         recv = sum(self.last[p][1] - self.first.get(p, (0, 0))[1] for p in self.last)
         return sent, recv
+
+    def wire_bytes(self) -> dict[str, int | str]:
+        """A run's `RunReport.wire_bytes`, after one last poll."""
+        self.poll()
+        sent, recv = self.total()
+        return {"source": "tcp", "router_to_agents": sent, "agents_to_router": recv, "total": sent + recv}
+
+
+@dataclass
+class LinkMeter:
+    """Counts the bytes on the agents' veth links (agents on namespaces); `link_bytes` reads
+    {agent: (bytes router → agent, bytes agent → router)}, as `netns.Topology.link_bytes`."""
+
+    link_bytes: Callable[[], dict[int, tuple[int, int]]]
+    first: dict[int, tuple[int, int]] = field(default_factory=dict)
+
+    def start(self) -> None:
+        self.first = self.link_bytes()
+
+    def poll(self) -> None:
+        pass  # interface counters only grow: the difference at the end is the run's
+
+    def wire_bytes(self) -> dict[str, int | str]:
+        last = self.link_bytes()
+        tx = sum(last[a][0] - self.first.get(a, (0, 0))[0] for a in last)
+        rx = sum(last[a][1] - self.first.get(a, (0, 0))[1] for a in last)
+        return {"source": "veth", "router_to_agents": tx, "agents_to_router": rx, "total": tx + rx}
 
 
 def iface_bytes(names: list[str], netns: str | None = None) -> dict[str, tuple[int, int]]:

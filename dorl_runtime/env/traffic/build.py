@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dorl_runtime import __version__
 from dorl_runtime.env.traffic import gridcity, scenario
 from dorl_runtime.env.traffic.counting import CountResult, count_vehicles
 from dorl_runtime.env.traffic.daily import parse_clock, tile_minutes
@@ -32,11 +33,9 @@ def _clock_text(seconds: float) -> str:
 
 
 def _common_provenance(res: CountResult, wall0: float, step_length: float, warmup_min: float) -> dict:
-    import dorl_runtime
-
     return {
         "sumo_version": sumo_version(),
-        "dorl_runtime_version": getattr(dorl_runtime, "__version__", "unknown"),
+        "dorl_runtime_version": __version__,
         "numpy_version": np.__version__,
         "python": platform.python_version(),
         "built_at": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),

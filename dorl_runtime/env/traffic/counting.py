@@ -23,6 +23,8 @@ from itertools import chain
 from pathlib import Path
 
 import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from dorl_runtime.env.traffic.testbed import TestbedError
 from dorl_runtime.env.traffic.window import Window
@@ -76,10 +78,7 @@ def _sumo_errors(*paths: Path) -> str:
 
 
 def _progress(enabled: bool):
-    """A rich progress bar over simulated minutes on a terminal; periodic log lines otherwise."""
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
+    """A rich progress bar over simulated minutes on a terminal; None otherwise."""
     console = Console(stderr=True)
     if enabled and console.is_terminal:
         return Progress(
@@ -87,6 +86,138 @@ def _progress(enabled: bool):
             TextColumn("sim min"), TimeRemainingColumn(), console=console, transient=False,
         )
     return None
+
+
+def _step_counts(step_length: float, warmup_s: float, minutes: int) -> tuple[int, int]:
+    """(steps per counted minute, warm-up steps), refusing timings that are not whole steps."""
+    if not 0 < step_length <= 1.0:
+        raise TestbedError(f"step length {step_length} s: must be in (0, 1] (SPEC §2)")
+    steps_per_min = 60.0 / step_length
+    if abs(steps_per_min - round(steps_per_min)) > 1e-9:
+        raise TestbedError(f"step length {step_length} s: 60 s must be a whole number of steps")
+    warm_steps = warmup_s / step_length
+    if warmup_s < 0 or abs(warm_steps - round(warm_steps)) > 1e-9:
+        raise TestbedError(f"warm-up {warmup_s} s: must be ≥ 0 and a whole number of steps")
+    if minutes < 1:
+        raise TestbedError(f"minutes to count must be ≥ 1, got {minutes}")
+    return int(round(steps_per_min)), int(round(warm_steps))
+
+
+def _start_sumo(libsumo, sumo_args: Sequence[str], step_length: float, seed: int | None, start_log: Path,
+                error_log: Path, label: str) -> None:
+    """Start SUMO in this process; a refusal becomes a TestbedError carrying SUMO's own error lines."""
+    cmd = ["sumo", *sumo_args, "--step-length", f"{step_length:g}", "--no-step-log", "--no-warnings",
+           "--duration-log.disable", "--error-log", str(error_log)]
+    if seed is not None:
+        cmd += ["--seed", str(int(seed))]
+    if libsumo.simulation.isLoaded():  # a previous run in this process died without closing
+        libsumo.close()
+    try:
+        with _stderr_to(start_log):
+            libsumo.start(cmd)
+    except Exception as err:  # libsumo raises TraCIException / FatalTraCIError with a terse text
+        detail = _sumo_errors(start_log, error_log) or str(err)
+        with contextlib.suppress(Exception):
+            libsumo.close()
+        raise TestbedError(f"{label}: SUMO rejected the scenario: {detail}") from None
+
+
+class _Tally:
+    """What the steps show, reduced as they come: distinct vehicles per cell and counted minute,
+    and the vehicles entering the window."""
+
+    def __init__(self, libsumo, window: Window, minutes: int, warm_steps: int, steps_per_min: int) -> None:
+        self.sumo, self.window, self.ncells = libsumo, window, window.cells
+        self.position = libsumo.constants.VAR_POSITION
+        self.warm_steps, self.steps_per_min = warm_steps, steps_per_min
+        self.counts = np.zeros((minutes, self.ncells), dtype=np.int32)
+        self.entries = np.zeros(minutes, dtype=np.int32)
+        self.ids: dict[str, int] = {}
+        self.was_inside = np.zeros(1024, dtype=bool)  # by vehicle number: inside the window last step
+        self.prev_inside = np.zeros(0, dtype=np.int64)
+        self.minute_keys: list[np.ndarray] = []
+        self.minute_entered: list[np.ndarray] = []
+        self.last_dep_minute = -1
+        self.departed = self.teleports = 0
+        self.done_minutes = 0
+
+    def observe(self, step: int) -> None:
+        """Read the state after `step`: new departures, every vehicle's cell, who entered."""
+        new = self._subscribe_departed()
+        num, cell = self._cells()
+        inside = cell >= 0
+        now_inside = num[inside]
+        if len(self.ids) > self.was_inside.size:
+            self.was_inside = np.concatenate([self.was_inside, np.zeros(max(len(self.ids), self.was_inside.size),
+                                                                        dtype=bool)])
+        entered = now_inside[~self.was_inside[now_inside]]
+        self.was_inside[self.prev_inside] = False
+        self.was_inside[now_inside] = True
+        self.prev_inside = now_inside
+        if step >= self.warm_steps:
+            self._count(step, now_inside * self.ncells + cell[inside], entered, bool(new))
+
+    def _subscribe_departed(self) -> tuple[str, ...]:
+        """One position subscription per departed vehicle, for its whole trip."""
+        sim = self.sumo.simulation
+        new = sim.getDepartedIDList()
+        for vid in new:
+            self.sumo.vehicle.subscribe(vid, (self.position,))
+            self.ids[vid] = len(self.ids)
+        self.departed += len(new)
+        self.teleports += sim.getStartingTeleportNumber()
+        return new
+
+    def _cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """(vehicle numbers, their cells or −1 outside the window) from one subscription read."""
+        res = self.sumo.vehicle.getAllSubscriptionResults()
+        n = len(res)
+        num = np.fromiter(map(self.ids.__getitem__, res), dtype=np.int64, count=n)
+        xy = np.fromiter(chain.from_iterable(r[self.position] for r in res.values()), dtype=np.float64, count=2 * n)
+        return num, self.window.cell_of(xy.reshape(n, 2))
+
+    def _count(self, step: int, keys: np.ndarray, entered: np.ndarray, departures: bool) -> None:
+        m = (step - self.warm_steps) // self.steps_per_min
+        self.minute_keys.append(keys)
+        self.minute_entered.append(entered)
+        if departures:
+            self.last_dep_minute = m
+        if (step - self.warm_steps + 1) % self.steps_per_min == 0:  # the minute's last step
+            unique = np.unique(np.concatenate(self.minute_keys))
+            self.counts[m] = np.bincount(unique % self.ncells, minlength=self.ncells)
+            self.entries[m] = np.unique(np.concatenate(self.minute_entered)).size
+            self.minute_keys.clear()
+            self.minute_entered.clear()
+            self.done_minutes = m + 1
+
+
+class _Reporter:
+    """Progress of a run: a bar on a terminal, else about ten log lines (none for short runs)."""
+
+    def __init__(self, enabled: bool, label: str, total_steps: int, steps_per_min: int) -> None:
+        self.enabled, self.label = enabled, label
+        self.total_steps, self.steps_per_min = total_steps, steps_per_min
+        self.bar = _progress(enabled)
+        self.task = self.bar.add_task(label, total=math.ceil(total_steps / steps_per_min)) if self.bar else None
+        # log lines only for runs of two simulated hours and more (not tests, not tiny scenarios)
+        self.every = max(1, total_steps // 10) if total_steps >= 120 * steps_per_min else 0
+
+    def start(self) -> None:
+        if self.bar:
+            self.bar.start()
+
+    def minute(self, step: int) -> None:
+        if self.bar:
+            self.bar.update(self.task, completed=step // self.steps_per_min)
+
+    def step(self, step: int) -> None:
+        if self.bar is None and self.enabled and self.every and step % self.every == 0:
+            log.info("simulating", scenario=self.label, sim_minutes=step // self.steps_per_min,
+                     of=self.total_steps // self.steps_per_min)
+
+    def stop(self) -> None:
+        if self.bar:
+            self.bar.stop()
 
 
 def count_vehicles(
@@ -107,123 +238,45 @@ def count_vehicles(
     With `stop_when_empty` the run ends early once SUMO expects no more vehicles (a scenario
     shorter than asked); only complete minutes are returned.
     """
-    import libsumo
+    import libsumo  # libsumo: 0.4 s of import, and `dorl` loads this module for every command
 
-    if not 0 < step_length <= 1.0:
-        raise TestbedError(f"step length {step_length} s: must be in (0, 1] (SPEC §2)")
-    steps_per_min = 60.0 / step_length
-    if abs(steps_per_min - round(steps_per_min)) > 1e-9:
-        raise TestbedError(f"step length {step_length} s: 60 s must be a whole number of steps")
-    steps_per_min = int(round(steps_per_min))
-    warm_steps = warmup_s / step_length
-    if warmup_s < 0 or abs(warm_steps - round(warm_steps)) > 1e-9:
-        raise TestbedError(f"warm-up {warmup_s} s: must be ≥ 0 and a whole number of steps")
-    warm_steps = int(round(warm_steps))
-    if minutes < 1:
-        raise TestbedError(f"minutes to count must be ≥ 1, got {minutes}")
-
-    ncells = window.cells
-    VP = libsumo.constants.VAR_POSITION
+    steps_per_min, warm_steps = _step_counts(step_length, warmup_s, minutes)
+    total_steps = warm_steps + minutes * steps_per_min
+    emptied = False
     with tempfile.TemporaryDirectory(prefix="dorl-sumo-") as tmp:
-        start_log = Path(tmp) / "start.log"
         error_log = Path(tmp) / "errors.log"
-        cmd = ["sumo", *sumo_args, "--step-length", f"{step_length:g}", "--no-step-log", "--no-warnings",
-               "--duration-log.disable", "--error-log", str(error_log)]
-        if seed is not None:
-            cmd += ["--seed", str(int(seed))]
-        if libsumo.simulation.isLoaded():  # a previous run in this process died without closing
-            libsumo.close()
-        try:
-            with _stderr_to(start_log):
-                libsumo.start(cmd)
-        except Exception as err:  # libsumo raises TraCIException / FatalTraCIError with a terse text
-            detail = _sumo_errors(start_log, error_log) or str(err)
-            with contextlib.suppress(Exception):
-                libsumo.close()
-            raise TestbedError(f"{label}: SUMO rejected the scenario: {detail}") from None
-
-        counts = np.zeros((minutes, ncells), dtype=np.int32)
-        entries = np.zeros(minutes, dtype=np.int32)
-        ids: dict[str, int] = {}
-        was_inside = np.zeros(1024, dtype=bool)  # by vehicle number: inside the window last step
-        prev_inside = np.zeros(0, dtype=np.int64)
-        minute_keys: list[np.ndarray] = []
-        minute_entered: list[np.ndarray] = []
-        last_dep_minute = -1
-        departed = teleports = 0
-        done_minutes = 0
-        emptied = False
-        total_steps = warm_steps + minutes * steps_per_min
-        bar = _progress(progress)
-        task = bar.add_task(label, total=math.ceil(total_steps / steps_per_min)) if bar else None
-        # without a terminal: about ten log lines, and none for short runs (tests, tiny scenarios)
-        report_every = max(1, total_steps // 10) if total_steps >= 120 * steps_per_min else 0
+        _start_sumo(libsumo, sumo_args, step_length, seed, Path(tmp) / "start.log", error_log, label)
+        tally = _Tally(libsumo, window, minutes, warm_steps, steps_per_min)
+        report = _Reporter(progress, label, total_steps, steps_per_min)
         wall0 = time.perf_counter()
         step = 0
         try:
-            if bar:
-                bar.start()
+            report.start()
             # State after step k is at simulated offset k·dt; offset warm-up..warm-up+60 is minute 0.
             # Step 0 (the begin time, before any step) holds no vehicles, so stepping starts at k = 1.
             for step in range(1, total_steps):
                 libsumo.simulationStep()
-                new = libsumo.simulation.getDepartedIDList()
-                for vid in new:
-                    libsumo.vehicle.subscribe(vid, (VP,))
-                    ids[vid] = len(ids)
-                departed += len(new)
-                teleports += libsumo.simulation.getStartingTeleportNumber()
-                res = libsumo.vehicle.getAllSubscriptionResults()
-                n = len(res)
-                num = np.fromiter(map(ids.__getitem__, res), dtype=np.int64, count=n)
-                xy = np.fromiter(chain.from_iterable(r[VP] for r in res.values()), dtype=np.float64, count=2 * n)
-                cell = window.cell_of(xy.reshape(n, 2))
-                inside = cell >= 0
-                now_inside = num[inside]
-                if len(ids) > was_inside.size:
-                    was_inside = np.concatenate([was_inside, np.zeros(max(len(ids), was_inside.size), dtype=bool)])
-                entered = now_inside[~was_inside[now_inside]]
-                was_inside[prev_inside] = False
-                was_inside[now_inside] = True
-                prev_inside = now_inside
-                if step >= warm_steps:
-                    m = (step - warm_steps) // steps_per_min
-                    minute_keys.append(now_inside * ncells + cell[inside])
-                    minute_entered.append(entered)
-                    if new:
-                        last_dep_minute = m
-                    if (step - warm_steps + 1) % steps_per_min == 0:  # the minute's last step
-                        keys = np.unique(np.concatenate(minute_keys))
-                        counts[m] = np.bincount(keys % ncells, minlength=ncells)
-                        entries[m] = np.unique(np.concatenate(minute_entered)).size
-                        minute_keys.clear()
-                        minute_entered.clear()
-                        done_minutes = m + 1
+                tally.observe(step)
                 if step % steps_per_min == 0:
-                    if bar:
-                        bar.update(task, completed=step // steps_per_min)
+                    report.minute(step)
                     if stop_when_empty and libsumo.simulation.getMinExpectedNumber() == 0:
                         emptied = True
                         break
-                if bar is None and progress and report_every and step % report_every == 0:
-                    log.info("simulating", scenario=label, sim_minutes=step // steps_per_min,
-                             of=total_steps // steps_per_min)
+                report.step(step)
         except (libsumo.TraCIException, libsumo.FatalTraCIError) as err:
             detail = _sumo_errors(error_log) or str(err)
             raise TestbedError(f"{label}: SUMO failed at simulated second {step * step_length:g}: {detail}") from None
-            if bar and not emptied:
-                bar.update(task, completed=math.ceil(total_steps / steps_per_min))
         finally:
-            if bar:
-                bar.stop()
+            report.stop()
             with contextlib.suppress(Exception):
                 libsumo.close()
         wall = time.perf_counter() - wall0
     if emptied and step < warm_steps + steps_per_min:
         raise TestbedError(f"{label}: the scenario has no vehicles left before the first counted minute "
                            f"(warm-up {warmup_s:g} s); shorten the warm-up")
+    done = tally.done_minutes
     return CountResult(
-        counts=counts[:done_minutes], entries=entries[:done_minutes], minutes=done_minutes,
-        last_departure_minute=min(last_dep_minute, done_minutes - 1), emptied=emptied, departed=departed,
-        teleports=teleports, sim_seconds=step * step_length, wall_seconds=wall,
+        counts=tally.counts[:done], entries=tally.entries[:done], minutes=done,
+        last_departure_minute=min(tally.last_dep_minute, done - 1), emptied=emptied, departed=tally.departed,
+        teleports=tally.teleports, sim_seconds=step * step_length, wall_seconds=wall,
     )

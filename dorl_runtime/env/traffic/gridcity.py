@@ -130,7 +130,7 @@ def build_network(workdir: Path) -> Path:
 
 
 def read_edges(net: Path) -> Edges:
-    import sumolib
+    import sumolib  # sumolib: 0.2 s of import, and `dorl` loads this module for every command
 
     n = sumolib.net.readNet(str(net))
     ids, mid, length, lanes, art, gate = [], [], [], [], [], []

@@ -6,19 +6,17 @@ import os
 import subprocess
 from pathlib import Path
 
+import sumo  # the eclipse-sumo wheel: SUMO's binaries and XML schemas
+
 from dorl_runtime.env.traffic.testbed import TestbedError
 
 
 def sumo_home() -> Path:
-    try:
-        import sumo  # the eclipse-sumo wheel
-    except ImportError:
-        raise TestbedError("the eclipse-sumo package is not installed (pip install eclipse-sumo)") from None
     return Path(sumo.SUMO_HOME)
 
 
 def sumo_version() -> str:
-    import libsumo
+    import libsumo  # libsumo: 0.4 s of import, and `dorl` loads this module for every command
 
     return str(libsumo.getVersion()[1])
 

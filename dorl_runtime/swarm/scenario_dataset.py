@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from dorl_runtime.config import load_config
-from dorl_runtime.env.plans import N_ACTIONS, PlanGenerator
+from dorl_runtime.env.grid import N_ACTIONS
+from dorl_runtime.env.plan_generation import PlanGenerator
+from dorl_runtime.epos.dataset import write_dataset
 
 
 def write_scenario_dataset(scenario: str | Path, folder: Path) -> Path:
@@ -25,15 +27,12 @@ def write_scenario_dataset(scenario: str | Path, folder: Path) -> Path:
     stations = np.arange(cfg.drones, dtype=np.int64) % cfg.stations
     book = PlanGenerator(cfg).generate(stations, rng, random_destinations=True)
     directions = rng.integers(0, N_ACTIONS, cfg.drones)
-    folder.mkdir(parents=True, exist_ok=True)
+    plans = {}
     for u, a in enumerate(directions):
         cand = book.candidates(u, int(a))
-        dense = cand.dense()
-        lines = [f"{float(c)!r}:" + ",".join(str(int(x)) for x in row) for c, row in zip(cand.costs, dense)]
-        (folder / f"agent_{u}.plans").write_text("\n".join(lines) + "\n", encoding="utf-8")
+        plans[u] = (cand.dense(), cand.costs)
     goal = np.ones(cfg.grid.cells * cfg.timeslots, dtype=np.int64)
-    (folder / "target.target").write_text(",".join(map(str, goal)) + "\n", encoding="utf-8")
-    return folder
+    return write_dataset(folder, plans, goal, target_name="target.target")
 
 
 def dataset_from_scenario(scenario: str | Path) -> str:

@@ -2,14 +2,14 @@
 
 `VecMultiAgentEnv` is all the trainer asks of an environment: E episodes of U agents stepped
 together, (E, U, D) observations in, (E, U) actions out, (E, U) rewards back, every episode the
-same fixed length (`horizon`). `WorldVecEnv` is that for the period-level DO-RL `World`; the
-timeslot environment of the MAPPO baseline can implement the same five members and reuse the
-trainer unchanged.
+same fixed length (`horizon`). `WorldVecEnv` is that for the period-level DO-RL `World`;
+`TimeslotVecEnv` for the minute-by-minute `TimeslotWorld` of the MAPPO baseline.
 
 `WorldVecEnv` steps its worlds in the training process or spreads them over worker processes
 (spawned, and this module never imports torch, so a worker neither loads it nor inherits its
-threads). Each world is reset from its own episode seed,
-so which process steps it changes nothing in the results.
+threads). Each world is reset from its own episode seed, so which process steps it changes
+nothing in the results. A worker builds its worlds' plan selectors itself (selectors need not
+pickle): the caller hands in a `SelectorFactory`, which must.
 """
 
 from __future__ import annotations
@@ -25,7 +25,11 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from dorl_runtime.config import ScenarioConfig
+from dorl_runtime.env.episodes import EpisodeResult
 from dorl_runtime.env.grid import N_ACTIONS
+from dorl_runtime.env.selection import PlanSelector, TimedSelector
+from dorl_runtime.env.timeslot import TimeslotWorld
+from dorl_runtime.env.world import World
 
 
 # -- the environment interface -----------------------------------------------------------------
@@ -65,6 +69,15 @@ class VecMultiAgentEnv(Protocol):
     def close(self) -> None: ...
 
 
+class SelectorFactory(Protocol):
+    """Builds a world's plan selector in the process that steps the world (so it must pickle:
+    worker processes are spawned). `name` is recorded with checkpoints and policies."""
+
+    name: str
+
+    def __call__(self, cfg: ScenarioConfig) -> PlanSelector: ...
+
+
 def episode_seed(base: int, index: int) -> int:
     """The seed of training episode `index` of a run seeded `base` (independent streams)."""
     return int(np.random.SeedSequence([base, index]).generate_state(1)[0])
@@ -73,14 +86,12 @@ def episode_seed(base: int, index: int) -> int:
 # -- the DO-RL worlds ---------------------------------------------------------------------------
 
 
-class _Slot:
-    """One World and the outcomes of its current episode."""
+class _TimedWorld:
+    """One World, the outcomes of its current episode, and the seconds it spent where."""
 
-    def __init__(self, cfg: ScenarioConfig, values: np.ndarray, selector: str, random_destinations: bool) -> None:
-        from dorl_runtime.coordinator.selectors import TimedSelector, make_selector
-        from dorl_runtime.env.world import World
-
-        self.selector = TimedSelector(make_selector(selector, cfg))
+    def __init__(self, cfg: ScenarioConfig, values: np.ndarray, selector: SelectorFactory,
+                 random_destinations: bool) -> None:
+        self.selector = TimedSelector(selector(cfg))
         self.world = World(cfg, values, self.selector, random_destinations=random_destinations)
         self.outcomes: list = []
         self.t_world = 0.0
@@ -97,8 +108,6 @@ class _Slot:
         return obs
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict]:
-        from dorl_runtime.env.episodes import EpisodeResult
-
         t0 = time.perf_counter()
         out = self.world.step(actions)
         self.outcomes.append(out)
@@ -117,14 +126,15 @@ class _Slot:
         return {"selection": sel, "world": self.t_world - sel, "observe": self.t_observe}
 
 
-def _worker_main(conn, cfg_json: str, values: np.ndarray, selector: str, random_destinations: bool, n: int) -> None:
+def _worker_main(conn, cfg_json: str, values: np.ndarray, selector: SelectorFactory, random_destinations: bool,
+                 n: int) -> None:
     """A worker process: owns n worlds, answers reset/step/timings until told to close."""
     # Ctrl-C reaches the whole process group; the trainer decides when to stop and closes its
     # workers itself, so a worker must not die mid-rollout from the user's first Ctrl-C
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         cfg = ScenarioConfig.model_validate_json(cfg_json)
-        slots = [_Slot(cfg, values, selector, random_destinations) for _ in range(n)]
+        worlds = [_TimedWorld(cfg, values, selector, random_destinations) for _ in range(n)]
         conn.send(("ok", None))
     except Exception:  # report the failure to the parent instead of dying silently
         conn.send(("error", traceback.format_exc()))
@@ -136,11 +146,11 @@ def _worker_main(conn, cfg_json: str, values: np.ndarray, selector: str, random_
             return
         try:
             if cmd == "reset":
-                conn.send(("ok", [s.reset(seed) for s, seed in zip(slots, arg)]))
+                conn.send(("ok", [w.reset(seed) for w, seed in zip(worlds, arg)]))
             elif cmd == "step":
-                conn.send(("ok", [s.step(a) for s, a in zip(slots, arg)]))
+                conn.send(("ok", [w.step(a) for w, a in zip(worlds, arg)]))
             elif cmd == "timings":
-                conn.send(("ok", [s.timings() for s in slots]))
+                conn.send(("ok", [w.timings() for w in worlds]))
             elif cmd == "close":
                 conn.send(("ok", None))
                 return
@@ -160,15 +170,12 @@ class WorldVecEnv:
         cfg: ScenarioConfig,
         values: np.ndarray,
         n_envs: int,
-        selector: str = "auto",
+        selector: SelectorFactory,
         workers: int = 0,
         random_destinations: bool = False,
     ) -> None:
-        from dorl_runtime.coordinator.selectors import resolve_selector
-        from dorl_runtime.env.world import World
-
         self.cfg = cfg
-        self.selector = resolve_selector(selector)
+        self.selector = selector.name
         probe = World(cfg, values)  # validates scenario against testbed here, with a clear error
         self.num_envs = n_envs
         self.n_agents = cfg.drones
@@ -182,7 +189,7 @@ class WorldVecEnv:
         self._conns: list = []
         self._rpc_s = 0.0
         if self.workers == 0:
-            self._slots = [_Slot(cfg, values, self.selector, random_destinations) for _ in range(n_envs)]
+            self._slots = [_TimedWorld(cfg, values, selector, random_destinations) for _ in range(n_envs)]
         else:
             ctx = mp.get_context("spawn")
             # slot i lives in worker i % W, so a partial rollout (fewer seeds) still uses all workers
@@ -191,7 +198,8 @@ class WorldVecEnv:
                 parent, child = ctx.Pipe()
                 proc = ctx.Process(
                     target=_worker_main,
-                    args=(child, cfg.model_dump_json(exclude_computed_fields=True), np.asarray(values), self.selector, random_destinations, counts[w]),
+                    args=(child, cfg.model_dump_json(exclude_computed_fields=True), np.asarray(values), selector,
+                          random_destinations, counts[w]),
                     daemon=True,
                 )
                 proc.start()
@@ -302,3 +310,105 @@ class WorldVecEnv:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# -- the MAPPO baseline's timeslot worlds -------------------------------------------------------
+
+
+class _PaddedTimeslotWorld:
+    """One TimeslotWorld padded to S minute-steps per period (a period may end before minute S:
+    the rest of its slot is no-op steps, reward 0, flagged invalid)."""
+
+    def __init__(self, cfg: ScenarioConfig, values: np.ndarray) -> None:
+        self.world = TimeslotWorld(cfg, values)
+        self.S = self.world.S
+        self.outcomes: list = []
+        self.minute = 0  # minute-steps taken in the current slot of S
+        self.padding = False  # the current period ended early; the rest of the slot is no-ops
+        self.padded_steps = 0
+        self.obs: np.ndarray | None = None
+
+    def reset(self, seed: int) -> np.ndarray:
+        self.world.reset(seed=int(seed))
+        self.outcomes, self.minute, self.padding, self.padded_steps = [], 0, False, 0
+        self.obs = self.world.observations()
+        return self.obs
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict[str, Any], bool]:
+        """(obs, rewards, done, info, real): real is False for a no-op padded step."""
+        U = self.world.U
+        rewards = np.zeros(U)
+        real = not (self.padding or self.world.done)
+        if not real:
+            self.padded_steps += 1
+        else:
+            rewards, out = self.world.step(actions)
+            if out is not None:
+                self.outcomes.append(out)
+                self.padding = True
+            if not self.world.done:
+                self.obs = self.world.observations()
+        self.minute += 1
+        if self.minute == self.S:
+            if not self.padding and not self.world.done:  # cannot happen: a period ends by minute S
+                raise RuntimeError("a timeslot period outlasted its S minutes")
+            self.minute, self.padding = 0, False
+        info: dict[str, Any] = {}
+        done = self.world.done and self.minute == 0
+        if done:
+            res = EpisodeResult("mappo", 0, tuple(self.outcomes))
+            info = {"episode": res.mean_metrics(), "start": int(self.world.world.start),
+                    "outcomes": tuple(self.outcomes), "padded_steps": self.padded_steps}
+        assert self.obs is not None
+        return self.obs, rewards, done, info, real
+
+
+class TimeslotVecEnv:
+    """E timeslot worlds as one `VecMultiAgentEnv`, each episode T·S minute-steps (the MAPPO
+    baseline, `coordinator/mappo.py` explains the padding)."""
+
+    def __init__(self, cfg: ScenarioConfig, values: np.ndarray, n_envs: int) -> None:
+        self.cfg = cfg
+        self._slots = [_PaddedTimeslotWorld(cfg, values) for _ in range(n_envs)]
+        probe = self._slots[0].world
+        self.num_envs = n_envs
+        self.n_agents = probe.U
+        self.obs_dim = probe.obs_dim
+        self.n_actions = N_ACTIONS
+        self.horizon = cfg.periods * probe.S
+        # DO-RL's period observation leads each minute's observation and is constant over a period
+        self.obs_static_dims = probe.world.obs_dim
+        self._active = 0
+
+    def reset(self, seeds: Sequence[int]) -> np.ndarray:
+        if not 1 <= len(seeds) <= self.num_envs:
+            raise ValueError(f"reset needs 1..{self.num_envs} seeds, got {len(seeds)}")
+        self._active = len(seeds)
+        return np.stack([s.reset(x) for s, x in zip(self._slots, seeds)]).astype(np.float32)
+
+    def step(self, actions: np.ndarray) -> VecStep:
+        actions = np.asarray(actions, dtype=np.int64)
+        if actions.shape != (self._active, self.n_agents):
+            raise ValueError(f"need actions of shape ({self._active}, {self.n_agents}), got {actions.shape}")
+        res = [s.step(a) for s, a in zip(self._slots, actions)]
+        infos = []
+        for r in res:  # the trainer logs "episode" metrics; outcomes stay out of its rows
+            infos.append({k: v for k, v in r[3].items() if k != "outcomes"})
+        self.last_infos = [r[3] for r in res]
+        return VecStep(
+            obs=np.stack([r[0] for r in res]).astype(np.float32),
+            rewards=np.stack([r[1] for r in res]).astype(np.float64),
+            dones=np.array([r[2] for r in res], dtype=bool),
+            infos=infos,
+            valid=np.array([r[4] for r in res], dtype=bool),
+        )
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "env": "mappo-timeslot",
+            "scenario": self.cfg.model_dump(mode="json", exclude_computed_fields=True),
+            "padding": "each period padded to S minute-steps (no-op, reward 0)",
+        }
+
+    def close(self) -> None:
+        pass

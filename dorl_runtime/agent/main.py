@@ -1,0 +1,70 @@
+"""An agent process from its command line: `dorl agent ...` and `python -m dorl_runtime.agent ...`.
+
+Both parse the same options (options.py) and end in `run`; the second never loads the rest of
+the CLI (the scenario configuration's pydantic and yaml, every other sub-command), which keeps
+each of many agent processes small.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+import zenoh
+
+from dorl_runtime.agent.keys import check_name
+from dorl_runtime.agent.options import (
+    AGENT_HELP, StartupError, add_agent_options, credentials_from_args, resolve_id, tls_from_args,
+)
+from dorl_runtime.agent.process import AgentOptions, run_agent
+from dorl_runtime.agent.runtime import AgentData
+from dorl_runtime.agent.zconf import ZenohOptions
+from dorl_runtime.logs import configure_logging
+
+
+def run(args: argparse.Namespace) -> int:
+    """Join the swarm and serve until stopped; StartupError when the options or the router refuse."""
+    agent = resolve_id(args.id, args.id_offset)
+    try:
+        check_name("swarm name", args.swarm)
+        zopts = ZenohOptions(
+            mode="client", connect=tuple(args.connect), lease_ms=args.lease_ms,
+            credentials=credentials_from_args(args), tls=tls_from_args(args),
+            connect_timeout_ms=args.connect_timeout_ms,
+        )
+        data = AgentData.from_dataset(args.dataset, agent, args.plans, args.target)
+    except (ValueError, OSError) as err:  # DatasetError is a ValueError
+        raise StartupError(str(err)) from None
+    opts = AgentOptions(
+        agent=agent, swarm=args.swarm, zenoh=zopts, dataset=args.dataset, max_plans=args.plans,
+        incarnation=args.incarnation, epos_timeout_s=args.epos_timeout,
+    )
+    try:
+        return asyncio.run(run_agent(opts, data))
+    except zenoh.ZError as err:  # cannot reach the router, or refused by it
+        raise StartupError(f"agent {agent}: cannot join the swarm: {err}") from None
+
+
+def standalone_parser() -> argparse.ArgumentParser:
+    """The parser of `python -m dorl_runtime.agent`: `dorl agent`'s options alone."""
+    parser = argparse.ArgumentParser(prog="python -m dorl_runtime.agent")
+    parser.add_argument("--log-json", action="store_true")
+    parser.add_argument("--log-level", default="info")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("agent", help=AGENT_HELP)
+    add_agent_options(p)
+    p.set_defaults(func=run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = standalone_parser().parse_args(["agent", *(sys.argv[1:] if argv is None else argv)])
+    configure_logging(args.log_json, args.log_level)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except StartupError as err:
+        print(f"dorl agent: error: {err}", file=sys.stderr)
+        return 2

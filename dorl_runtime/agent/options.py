@@ -1,0 +1,108 @@
+"""Command-line options of an agent process, and the Zenoh options it shares with the router and
+the trigger (`dorl router`, `dorl swarm run`).
+
+They live here, below the CLI, so that `python -m dorl_runtime.agent` parses exactly the options
+of `dorl agent` without loading the rest of the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import socket
+
+from dorl_runtime.agent.zconf import DEFAULT_LEASE_MS, Credentials, TlsFiles
+
+
+class StartupError(Exception):
+    """What was given cannot start the process (a bad value, a router that refuses it): one line, exit 2."""
+
+
+# --- Zenoh: authentication, TLS, lease ----------------------------------------------------------
+
+
+def add_zenoh_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("authentication (Zenoh user/password; TLS optional)")
+    g.add_argument("--user", help="Swarm user name (or DORL_ZENOH_USER).")
+    g.add_argument("--password", help="Swarm password (prefer --password-file or DORL_ZENOH_PASSWORD).")
+    g.add_argument("--password-file", metavar="FILE", help="File holding the swarm password.")
+    g.add_argument("--tls-ca", metavar="PEM", help="CA certificate for tls/ endpoints.")
+    g.add_argument("--tls-cert", metavar="PEM", help="This router's TLS certificate.")
+    g.add_argument("--tls-key", metavar="PEM", help="This router's TLS private key.")
+    g.add_argument(
+        "--lease-ms", type=int, default=DEFAULT_LEASE_MS,
+        help="Zenoh link lease: a silent peer is declared gone after this long (default 1000).",
+    )
+
+
+def credentials_from_args(args: argparse.Namespace) -> Credentials | None:
+    try:
+        return Credentials.from_sources(args.user, args.password, args.password_file)
+    except (ValueError, OSError) as err:
+        raise StartupError(f"credentials: {err}") from None
+
+
+def tls_from_args(args: argparse.Namespace) -> TlsFiles | None:
+    if not args.tls_ca:
+        if args.tls_cert or args.tls_key:
+            raise StartupError("--tls-cert/--tls-key need --tls-ca")
+        return None
+    return TlsFiles(args.tls_ca, args.tls_cert, args.tls_key)
+
+
+# --- the agent ----------------------------------------------------------------------------------
+
+AGENT_HELP = "Run one agent process (one drone) of a swarm."
+
+
+def add_agent_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--id", required=True,
+        help="Agent id: a non-negative integer (its dataset file agent_<id>.plans), or 'auto': "
+        "$DORL_AGENT_ID, else the trailing number of the host name (Kubernetes StatefulSet pods "
+        "name-0, name-1, ...), else of the name the host's address resolves to (Compose replicas "
+        "project-agent-1, -2, ...).",
+    )
+    p.add_argument("--id-offset", type=int, default=0,
+                   help="Added to an 'auto' id (Compose numbers replicas from 1: use -1).")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", required=True,
+                   help="Router endpoint, e.g. tcp/router:7447 (repeatable for several routers).")
+    p.add_argument("--swarm", default="default", help="Swarm name: the key prefix dorl/<swarm>/.")
+    p.add_argument("--dataset", required=True, metavar="DIR",
+                   help="I-EPOS dataset folder; the agent reads only its own plans and the target.")
+    p.add_argument("--plans", type=int, default=None, help="Use at most this many plans.")
+    p.add_argument("--target", metavar="FILE", help="Goal file, when the dataset folder has several.")
+    p.add_argument("--incarnation", type=int, default=0,
+                   help="Incarnation number for the liveliness token (default: from the clock).")
+    p.add_argument("--epos-timeout", type=float, default=1.0,
+                   help="Seconds an EPOS wait lasts before the core resends and reports a stall.")
+    p.add_argument("--connect-timeout-ms", type=int, default=5000,
+                   help="How long to keep trying the router at start (default 5000).")
+    add_zenoh_options(p)
+
+
+def resolve_id(text: str, offset: int = 0) -> int:
+    if text == "auto":
+        found = _auto_id()
+        if found is None:
+            raise StartupError("--id auto: no DORL_AGENT_ID and no number at the end of the host name")
+        text = str(int(found) + offset)
+    if not text.isdigit() or len(text) > 9:
+        raise StartupError(f"--id {text!r}: must be a non-negative integer below 10^9 (or 'auto')")
+    return int(text)
+
+
+def _auto_id() -> str | None:
+    if os.environ.get("DORL_AGENT_ID", "").isdigit():
+        return os.environ["DORL_AGENT_ID"]
+    host = os.environ.get("HOSTNAME") or socket.gethostname()
+    m = re.search(r"-(\d+)$", host)
+    if m:
+        return m.group(1)
+    try:  # Compose: the container's address resolves to <project>-<service>-<index>.<network>
+        name = socket.gethostbyaddr(socket.gethostbyname(host))[0].split(".")[0]
+    except OSError:
+        return None
+    m = re.search(r"-(\d+)$", name)
+    return m.group(1) if m else None

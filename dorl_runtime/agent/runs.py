@@ -1,0 +1,120 @@
+"""One tree run on one agent: its state, and carrying out what the EPOS core asks for.
+
+A run starts with a core built exactly as the in-process engine builds it (`new_state`) and a
+`started` report (`begin`). From then on every batch of core effects goes through `apply`:
+messages become enveloped puts on the receiver's key, timers become the driver's timers, each
+global response the root computes becomes an `iteration` report, and `Finished` ends the run
+with a `done` report that carries the selections and this agent's counters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from dorl_runtime.agent.envelope import Kind
+from dorl_runtime.agent.membership import View
+from dorl_runtime.epos import wire
+from dorl_runtime.epos.core import EposAgent
+from dorl_runtime.epos.costs import global_cost, local_cost_sum
+from dorl_runtime.epos.messages import (
+    CancelTimer, Finished, GlobalResponse, PlanSelected, Rejected, Send, SetTimer, Stalled, Start, Up,
+)
+from dorl_runtime.epos.problem import EposConfig
+
+if TYPE_CHECKING:
+    from dorl_runtime.agent.runtime import AgentRuntime
+
+
+@dataclass
+class RunState:
+    run: int
+    config: EposConfig
+    start_members: tuple[int, ...]
+    view: View
+    core: EposAgent | None
+    started_wall: float
+    selected: dict[int, int] = field(default_factory=dict)
+    finished: bool = False
+    isolated: bool = False
+    syncs: dict[int, int] = field(default_factory=dict)  # as the new root: member → iteration
+    resumed_epoch: int = 0  # the last epoch the core was moved to
+    resume_sent: dict[int, bytes] = field(default_factory=dict)  # epoch → RESUME body (root)
+    detect_wall: float | None = None
+    warm: bool = True  # repairs keep the survivors' selections (MembershipChanged.warm)
+    redone: int = 0  # iterations some survivor had started and now does again
+
+
+class TreeRuns:
+    """Runs the EPOS core of this agent's tree runs; the runtime owns the state and the outputs."""
+
+    def __init__(self, runtime: AgentRuntime) -> None:
+        self.rt = runtime
+
+    def new_state(self, run: int, config: EposConfig, members: tuple[int, ...], *,
+                  all_sparse: bool | None, warm: bool) -> RunState:
+        rt = self.rt
+        ids = rt.data.dataset_ids if rt.id in rt.data.dataset_ids else (rt.id,)
+        # `all_sparse` is agreed for the run so that every agent decides with one cost model.
+        core = EposAgent.for_agent(
+            rt.id, rt.data.plans, config=config, goal=rt.data.goal, ids=ids, members=members,
+            all_sparse=all_sparse, run=run, epoch=0,
+        )
+        rt.meter.reset()
+        return RunState(run, config, members, View(run, 0, members), core, rt.clock(), warm=warm)
+
+    def begin(self, st: RunState) -> None:
+        """Report the run as started and hand the core its Start (the runtime's state is `st`)."""
+        self.rt.report({"ev": "started", "run": st.run, "members": len(st.start_members), "digest": st.view.digest})
+        self.apply(st, st.core.handle(Start(self.rt.clock())))
+
+    def apply(self, st: RunState, effects) -> None:
+        rt = self.rt
+        vectors: dict[int, list] = {}  # a node's Downs to its children share one response array
+        for eff in effects:
+            if isinstance(eff, Send):
+                msg = eff.message
+                phase = "up" if isinstance(msg, Up) else "down"
+                vec = vectors.get(id(msg.response))
+                if vec is None:
+                    vec = vectors[id(msg.response)] = wire.encode_vector(msg.response)
+                rt.put_env(Kind.EPOS, eff.to, phase, msg.run, msg.epoch, st.view.digest,
+                           msg.iteration, wire.encode(msg, vector=vec))
+            elif isinstance(eff, SetTimer):
+                rt.set_timer(("core", st.run, eff.key), eff.delay)
+            elif isinstance(eff, CancelTimer):
+                rt.cancel_timer(("core", st.run, eff.key))
+            elif isinstance(eff, PlanSelected):
+                st.selected[eff.iteration] = eff.plan
+            elif isinstance(eff, GlobalResponse):
+                self._report_iteration(st, eff)
+            elif isinstance(eff, Finished):
+                self._finish(st, eff)
+            elif isinstance(eff, Stalled):
+                rt.meter.reject("stalled")
+                rt.log.debug("stalled", key=str(eff.key), missing=eff.missing)
+            elif isinstance(eff, Rejected):
+                rt.reject("core-rejected", eff.reason)
+
+    def _report_iteration(self, st: RunState, g: GlobalResponse) -> None:
+        rt = self.rt
+        gc = global_cost(st.config.global_cost, g.response, rt.data.goal)
+        local, unfair = local_cost_sum(g.dsum, g.dsq, g.agents)
+        rt.report({"ev": "iteration", "run": st.run, "epoch": st.view.epoch, "iteration": g.iteration,
+                   "global_cost": float(gc), "local_cost": local, "unfairness": unfair,
+                   "agents": g.agents, "t": rt.clock()})
+
+    def _finish(self, st: RunState, eff: Finished) -> None:
+        rt = self.rt
+        st.finished = True
+        rt.cancel_timers(run=st.run)
+        body = {
+            "ev": "done", "run": st.run, "epoch": st.view.epoch, "digest": st.view.digest,
+            "plan": eff.plan, "iterations": eff.iterations,
+            "selected": {str(k): v for k, v in sorted(st.selected.items())},
+            "meter": rt.meter.snapshot(), "t": rt.clock(),
+            "wall_s": rt.clock() - st.started_wall,
+        }
+        if st.core is not None and st.core.view.is_root:
+            body["members"] = list(st.view.members)
+        rt.report(body)

@@ -1,0 +1,146 @@
+"""One run as the orchestrator sees it: the run command out, the agents' reports in, a `RunReport`.
+
+The command is sent again every second until every agent has started (an agent that has it
+refuses the repeat as a stale run). The run is complete when every member the root names in
+its `done` report is done; it is reported incomplete when `run_timeout_s` passes first. While
+the run goes on, the root's `iteration` reports trigger the faults due at an iteration, and
+the survivors' `detect` and `resume` reports time each fault's detection and repair.
+"""
+
+from __future__ import annotations
+
+import time
+
+from dorl_runtime.agent.commands import RunCommand
+from dorl_runtime.logs import get_logger
+from dorl_runtime.swarm.fault_injector import FaultInjector
+from dorl_runtime.swarm.observer import SwarmObserver, next_within
+from dorl_runtime.swarm.report import RunReport
+from dorl_runtime.swarm.wirebytes import LinkMeter, TcpMeter
+
+log = get_logger("dorl.swarm")
+RESEND_S = 1.0
+
+
+class RunCollector:
+    def __init__(self, observer: SwarmObserver, command: RunCommand, members: list[int],
+                 faults: FaultInjector, meter: TcpMeter | LinkMeter | None, timeout_s: float) -> None:
+        self.observer = observer
+        self.command = command
+        self.members = members
+        self.faults = faults
+        self.meter = meter
+        self.timeout_s = timeout_s
+        self.started: set[int] = set()
+        self.done: dict[int, dict] = {}  # agent → its `done` report
+        self.order: list[dict] = []  # the root's `iteration` reports, as they came
+        self.root_members: list[int] | None = None  # the final view, from the root's `done`
+
+    async def collect(self, report: RunReport) -> None:
+        """Run to completion or timeout; fills `report` (all but the wire bytes and the fault-free cost)."""
+        if self.meter is not None:
+            self.meter.start()
+        q = self.observer.listen()
+        t0 = time.time()
+        self.faults.arm()
+        self._send()
+        try:
+            report.completed = await self._gather(q)
+        finally:
+            self.observer.unlisten(q)
+            self.faults.disarm()
+        report.wall_s = (max((d["t"] for d in self.done.values()), default=time.time())) - t0
+        self.faults.restore()
+        self._assemble(report)
+
+    def _send(self) -> None:
+        self.observer.ctl(self.command.to_map(), self.command.run)
+
+    async def _gather(self, q) -> bool:
+        """Handle the run's reports until every member is done (True) or the time is up (False)."""
+        resend_at = time.monotonic() + RESEND_S
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            if self.root_members is not None and set(self.root_members) <= set(self.done):
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0:
+                log.warning("run timed out", run=self.command.run, done=len(self.done))
+                return False
+            if self.meter is not None:
+                self.meter.poll()
+            if time.monotonic() > resend_at and not set(self.members) <= self.started | set(self.done):
+                # A run command that did not reach every agent is sent again; bounded by the timeout.
+                self._send()
+                resend_at = time.monotonic() + RESEND_S
+            ev = await next_within(q, min(left, 0.25))
+            if ev is not None and ev.get("run") == self.command.run:
+                self._on_event(ev)
+
+    def _on_event(self, ev: dict) -> None:
+        kind = ev["ev"]
+        if kind == "started":
+            self.started.add(ev["agent"])
+        elif kind == "iteration":
+            self.order.append(ev)
+            self.faults.on_iteration(ev["iteration"])
+            for rec in self.faults.records:
+                if rec.epoch is not None and rec.repair_s is None and ev.get("epoch", 0) >= rec.epoch:
+                    rec.repair_s = ev["t"] - rec.applied_t
+        elif kind == "detect":
+            gone = set(ev.get("gone") or [])
+            for rec in self.faults.records:
+                if rec.applied_t is not None and rec.detect_s is None and gone & set(rec.targets):
+                    rec.detect_s = ev["t"] - rec.applied_t
+                    rec.epoch = ev.get("epoch")
+        elif kind == "resume":
+            for rec in self.faults.records:
+                if rec.epoch is not None and rec.resume_s is None and ev.get("epoch", 0) >= rec.epoch:
+                    rec.resume_s = ev["t"] - rec.applied_t
+        elif kind == "done":
+            self.done[ev["agent"]] = ev
+            if isinstance(ev.get("members"), list):
+                self.root_members = [int(m) for m in ev["members"]]
+
+    def _assemble(self, report: RunReport) -> None:
+        done = self.done
+        # The root's per-iteration reports, in the order they happened (after a repair an
+        # iteration number can repeat: the resumed view redoes it).
+        for ev in self.order:
+            report.global_cost.append(ev["global_cost"])
+            report.local_cost.append(ev["local_cost"])
+            report.unfairness.append(ev["unfairness"])
+            report.iteration_t.append(ev["t"])
+            report.epochs.append(ev.get("epoch", 0))
+        report.iterations_redone = len(self.order) - len({ev["iteration"] for ev in self.order})
+        report.survivors = sorted(self.root_members or done)
+        self._assemble_selections(report)
+        for a, d in sorted(done.items()):
+            report.final[a] = d["plan"]
+            m = d.get("meter", {})
+            report.per_agent[a] = {"messages": m.get("messages", 0), "bytes": m.get("bytes", 0),
+                                   "rejected": m.get("rejected", {}), "wall_s": d.get("wall_s")}
+            report.messages += m.get("messages", 0)
+            report.bytes += m.get("bytes", 0)
+            for phase, (n, b) in m.get("by_phase", {}).items():
+                row = report.messages_by_phase.setdefault(phase, [0, 0])
+                row[0] += n
+                row[1] += b
+            for it, (n, b) in m.get("by_iteration", {}).items():
+                row = report.messages_by_iteration.setdefault(int(it), [0, 0])
+                row[0] += n
+                row[1] += b
+            for reason, n in m.get("rejected", {}).items():
+                report.rejected[reason] = report.rejected.get(reason, 0) + n
+
+    def _assemble_selections(self, report: RunReport) -> None:
+        """Each iteration's plan of every starting member, in id order: -1 for a member that
+        never reported done, the previous plan where its report skips an iteration."""
+        last: dict[int, int] = {}
+        its = sorted({int(k) for d in self.done.values() for k in d.get("selected", {})})
+        for it in its:
+            for a, d in self.done.items():
+                plan = d.get("selected", {}).get(str(it))
+                if plan is not None:
+                    last[a] = plan
+            report.selected.append([last.get(a, -1) for a in sorted(self.members)])

@@ -1,0 +1,139 @@
+"""The orchestrator's own Zenoh session: agents' reports in, control commands out.
+
+Zenoh calls back on its own threads; the callback only hands the sample to the loop, where one
+task opens every report and passes it to whoever listens (`listen`): the view of every agent is
+kept here, so `wait_formed` can tell when all agents see the same members.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from dorl_runtime.agent.commands import CTL_SENDER
+from dorl_runtime.agent.envelope import Envelope, EnvelopeRejected, Kind, open_envelope, pack_map, unpack_map
+from dorl_runtime.agent.keys import Keys
+from dorl_runtime.agent.membership import digest
+from dorl_runtime.agent.zconf import Credentials, ZenohOptions, open_session
+from dorl_runtime.logs import get_logger
+from dorl_runtime.swarm.spec import SwarmError
+
+log = get_logger("dorl.swarm")
+
+
+async def next_within(q: asyncio.Queue, timeout: float):
+    """The next item, or None after `timeout`. Not `wait_for`: on 3.11 it can swallow a
+    cancellation (Ctrl-C) that arrives as the item does, and reports arrive all the time."""
+    try:
+        async with asyncio.timeout(timeout):
+            return await q.get()
+    except TimeoutError:
+        return None
+
+
+class SwarmObserver:
+    """Watches one swarm's reports and sends it commands; never carries EPOS traffic."""
+
+    def __init__(self, keys: Keys) -> None:
+        self.keys = keys
+        self.session = None
+        self.views: dict[int, tuple[int, str]] = {}  # agent → (members, digest) as last reported
+        self.sparse: dict[int, bool] = {}  # agent → whether its plans are sparse (cost model)
+        self._samples: asyncio.Queue = asyncio.Queue()
+        self._listeners: list[asyncio.Queue] = []
+        self._subs: list = []
+        self._pump: asyncio.Task | None = None
+
+    def open(self, endpoint: str, credentials: Credentials | None, lease_ms: int) -> None:
+        """Connect to the router and start reading reports (call from the running loop)."""
+        self.session = open_session(ZenohOptions(
+            mode="client", connect=(endpoint,), lease_ms=lease_ms, credentials=credentials,
+        ))
+        loop = asyncio.get_running_loop()
+
+        def on_report(sample) -> None:
+            try:
+                loop.call_soon_threadsafe(self._samples.put_nowait, (str(sample.key_expr), bytes(sample.payload.to_bytes())))
+            except RuntimeError:
+                pass
+
+        self._subs.append(self.session.declare_subscriber(self.keys.report_all, on_report))
+        self._pump = asyncio.create_task(self._pump_reports())
+
+    # --- reports --------------------------------------------------------------------------------
+
+    def listen(self) -> asyncio.Queue:
+        q: asyncio.Queue = asyncio.Queue()
+        self._listeners.append(q)
+        return q
+
+    def unlisten(self, q: asyncio.Queue) -> None:
+        if q in self._listeners:
+            self._listeners.remove(q)
+
+    async def _pump_reports(self) -> None:
+        while True:
+            key, payload = await self._samples.get()
+            try:
+                env = open_envelope(payload, self.keys.swarm)
+                if env.kind is not Kind.REPORT:
+                    raise EnvelopeRejected("bad-kind", env.kind.name)
+                body = unpack_map(env.body, {"ev": str, "agent": int})
+            except EnvelopeRejected as rej:
+                log.warning("report rejected", key=key, reason=rej.reason)
+                continue
+            if body["ev"] == "view" and isinstance(body.get("digest"), str):
+                self.views[body["agent"]] = (body.get("members", 0), body["digest"])
+                if isinstance(body.get("sparse"), bool):
+                    self.sparse[body["agent"]] = body["sparse"]
+            for q in self._listeners:
+                q.put_nowait(body)
+
+    async def wait_formed(self, agents: list[int], timeout: float, exited: Callable[[], list[str]]) -> None:
+        """Until every listed agent reports the same view: exactly these agents."""
+        want = digest(agents)
+        deadline = time.monotonic() + timeout
+        q = self.listen()
+        try:
+            while True:
+                if all(self.views.get(a, (0, ""))[1] == want for a in agents):
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    behind = [a for a in agents if self.views.get(a, (0, ""))[1] != want]
+                    raise SwarmError(f"swarm did not form within {timeout:.0f}s: agents {behind[:10]} "
+                                     f"have another view; exited: {exited()[:10]}")
+                if not any(a in self.views for a in agents):
+                    self.ctl({"cmd": "status"})  # agents that started before our subscriber
+                if await next_within(q, min(left, 1.0)) is None:
+                    self.ctl({"cmd": "status"})
+        finally:
+            self.unlisten(q)
+
+    # --- commands -------------------------------------------------------------------------------
+
+    def ctl(self, body: dict, run: int = -1) -> None:
+        env = Envelope(self.keys.swarm, Kind.CTL, CTL_SENDER, 0, run, 0, "", -1, pack_map(body))
+        self.session.put(self.keys.ctl, env.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+
+    # --- close ----------------------------------------------------------------------------------
+
+    async def close(self) -> None:
+        if self._pump is not None:
+            self._pump.cancel()
+            try:
+                await self._pump
+            except (asyncio.CancelledError, Exception):
+                pass
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        self._subs.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None

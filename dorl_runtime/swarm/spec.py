@@ -1,0 +1,46 @@
+"""What a swarm is asked to be (`SwarmSpec`), and the error when it cannot come up."""
+
+from __future__ import annotations
+
+import secrets
+from dataclasses import dataclass, field
+
+from dorl_runtime.agent.zconf import Credentials
+from dorl_runtime.epos.problem import EposConfig
+from dorl_runtime.swarm.faults import FaultPlan
+
+
+class SwarmError(RuntimeError):
+    """The swarm could not be brought up (router or agents did not start in time)."""
+
+
+@dataclass
+class SwarmSpec:
+    dataset: str
+    agents: list[int]
+    epos: EposConfig
+    max_plans: int | None = None
+    target: str | None = None  # the goal file, when the dataset folder has several
+    faults: FaultPlan | None = None
+    netns: bool = False
+    mode: str = "tree"  # or "all-to-all"
+    lease_ms: int = 1000
+    epos_timeout_s: float = 1.0
+    ready_timeout_s: float = 60.0
+    run_timeout_s: float = 120.0
+    log_dir: str | None = None
+    swarm: str = field(default_factory=lambda: f"s{secrets.token_hex(4)}")
+    # Set both to drive a swarm that already runs elsewhere (`dorl swarm run`): no processes
+    # are started, faults and wire-byte counters are not available.
+    connect: str | None = None
+    credentials: Credentials | None = None
+    warm_repair: bool = True  # survivors keep their selections across a repair (else re-select)
+
+    @property
+    def local(self) -> bool:
+        """Whether this machine starts the router and the agents (not `connect`ed elsewhere)."""
+        return self.connect is None
+
+    @property
+    def needs_netns(self) -> bool:
+        return self.netns or (self.faults is not None and self.faults.needs_netns)
