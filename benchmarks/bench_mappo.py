@@ -25,7 +25,7 @@ import yaml
 
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.coordinator.learner_config import LearnerConfig
-from dorl_runtime.coordinator.mappo import build_mappo_trainer
+from dorl_runtime.coordinator.mappo_trainer import build_mappo_trainer
 from dorl_runtime.env.traffic.testbed import load_testbed
 
 TARGET_EPISODES, TARGET_S = 5000, 1800.0

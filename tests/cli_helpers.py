@@ -1,7 +1,9 @@
 """Running the `dorl` command in a real subprocess, for the CLI smoke tests."""
 
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 
 def dorl(*args, check=True, timeout=240):
@@ -11,3 +13,20 @@ def dorl(*args, check=True, timeout=240):
     if check and proc.returncode != 0:
         raise AssertionError(f"dorl {' '.join(args)} exited {proc.returncode}:\n{proc.stderr}")
     return proc
+
+
+def processes_mentioning(marker: str) -> list[int]:
+    """Pids (not this one, not zombies) whose command line contains `marker`, e.g. a test's
+    unique dataset or output path: what a test left running."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().split()[2]
+        except OSError:
+            continue
+        if marker in cmd and state != "Z":
+            pids.append(int(d.name))
+    return pids

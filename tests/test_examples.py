@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import processes_mentioning
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 TINY_DATASET = EXAMPLES / "epos-tiny"
@@ -41,20 +42,6 @@ def _run(script: str, *args: str, cwd: Path, timeout: float = 120, **env: str) -
     assert proc.returncode == 0, f"{script} exited {proc.returncode}:\n{err[-3000:]}"
     return out
 
-
-def _processes_mentioning(marker: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit() or int(d.name) == os.getpid():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = (d / "stat").read_text().split()[2]
-        except OSError:
-            continue
-        if marker in cmd and state != "Z":
-            pids.append(int(d.name))
-    return pids
 
 
 def test_every_example_script_is_run_here_and_written_alike():
@@ -130,7 +117,7 @@ def test_swarm_with_a_fault_plan(tmp_path):
     # THEN the thawed agent takes part in run 1, the killed one does not, and nothing is left running
     assert second.startswith("1: completed with 4 agents"), report
     assert len(list((out / "logs").glob("agent-*.log"))) == 5, "every agent's log kept"
-    assert _processes_mentioning(str(out)) == []
+    assert processes_mentioning(str(out)) == []
 
 
 def test_train_then_evaluate_against_epos_and_greedy(tmp_path):

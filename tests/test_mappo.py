@@ -9,7 +9,7 @@ import torch
 
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.coordinator.learner_config import LearnerConfig
-from dorl_runtime.coordinator.mappo import build_mappo_trainer
+from dorl_runtime.coordinator.mappo_trainer import build_mappo_trainer
 from dorl_runtime.coordinator.trainer import TIMING_COLUMNS
 from dorl_runtime.env.timeslot import TimeslotWorld
 from dorl_runtime.env.traffic.testbed import load_testbed

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_helpers import processes_mentioning
 
 from dorl_runtime.swarm.children import dorl_command
 from dorl_runtime.swarm.synthetic import write_synthetic_dataset
@@ -18,28 +19,13 @@ from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 pytestmark = pytest.mark.timeout(120)
 
 
-def _processes_mentioning(marker: str) -> list[int]:
-    """Pids whose command line contains `marker` (the test's unique dataset path)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit() or int(d.name) == os.getpid():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = (d / "stat").read_text().split()[2]
-        except OSError:
-            continue
-        if marker in cmd and state != "Z":
-            out.append(int(d.name))
-    return out
-
 
 def _wait_gone(marker: str, timeout: float = 15.0) -> list[int]:
     deadline = time.monotonic() + timeout
-    left = _processes_mentioning(marker)
+    left = processes_mentioning(marker)
     while left and time.monotonic() < deadline:
         time.sleep(0.1)  # polling the process table: there is no event for "someone else exited"
-        left = _processes_mentioning(marker)
+        left = processes_mentioning(marker)
     return left
 
 
@@ -58,7 +44,7 @@ def test_swarm_up_json(tmp_path):
         assert run["messages"] == 2 * 3 * 6
         assert run["wire_bytes"]["total"] > 0 and run["wall_s"] > 0
         assert set(run["final"]) == {"0", "1", "2", "3"}
-    assert _processes_mentioning(str(ds)) == []
+    assert processes_mentioning(str(ds)) == []
 
 
 @pytest.mark.parametrize(
@@ -93,7 +79,7 @@ def test_no_orphans_when_the_orchestrator_stops(tmp_path, sig):
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             ups = [p for p in logs.glob("agent-*.log") if b"agent up" in p.read_bytes()]
-            if len(ups) == 4 and len(_processes_mentioning(str(ds))) >= 5:
+            if len(ups) == 4 and len(processes_mentioning(str(ds))) >= 5:
                 break
             time.sleep(0.1)  # waiting on other processes' logs: no event to wait on
         else:
@@ -109,7 +95,7 @@ def test_no_orphans_when_the_orchestrator_stops(tmp_path, sig):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-        for pid in _processes_mentioning(str(ds)):
+        for pid in processes_mentioning(str(ds)):
             os.kill(pid, signal.SIGKILL)
 
 

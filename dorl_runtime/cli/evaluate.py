@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, default=5, metavar="K", help="Episodes, seeds 0..K-1 (default 5).")
     p.add_argument(
         "--selector", default="auto", choices=list(SELECTOR_NAMES),
-        help="Plan selector for do-rl (auto: EPOS when installed).",
+        help="Plan selector for do-rl (auto is epos).",
     )
     p.add_argument("--json", action="store_true", help="Print one JSON object {method, seeds, metrics}.")
     add_config_options(p)

@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", default=None, metavar="DIR[,DIR]",
                    help="Also draw the training curves of these `dorl train` run folders.")
     p.add_argument("--selector", default="auto", choices=list(SELECTOR_NAMES),
-                   help="Plan selector of DO-RL (auto: EPOS when installed).")
+                   help="Plan selector of DO-RL (auto is epos).")
     p.add_argument("--json", action="store_true", help="Print a JSON summary (files, notes) at the end.")
     p.set_defaults(func=run)
 

@@ -53,7 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, help="Worker processes for the worlds (default 2).")
     p.add_argument(
         "--selector", default="auto", choices=list(SELECTOR_NAMES),
-        help="Plan selector inside the chosen direction (auto: EPOS when installed).",
+        help="Plan selector inside the chosen direction (auto is epos).",
     )
     p.add_argument("--no-progress", action="store_true", help="No progress bar (logs only).")
     p.add_argument("--json", action="store_true", help="Print a JSON summary of the run at the end.")

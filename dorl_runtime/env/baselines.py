@@ -1,5 +1,5 @@
 """What the baselines that need no learning do in the world (SPEC §4): Greedy's plans and the
-EPOS baseline's random directions (their evaluations: `methods.greedy`, `methods.epos`)."""
+EPOS baseline's random directions (their evaluations: `methods.greedy`, `methods.epos_baseline`)."""
 
 from __future__ import annotations
 

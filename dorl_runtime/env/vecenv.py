@@ -365,7 +365,7 @@ class _PaddedTimeslotWorld:
 
 class TimeslotVecEnv:
     """E timeslot worlds as one `VecMultiAgentEnv`, each episode T·S minute-steps (the MAPPO
-    baseline, `coordinator/mappo.py` explains the padding)."""
+    baseline, `coordinator/mappo_trainer.py` explains the padding)."""
 
     def __init__(self, cfg: ScenarioConfig, values: np.ndarray, n_envs: int) -> None:
         self.cfg = cfg

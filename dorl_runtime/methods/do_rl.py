@@ -1,6 +1,6 @@
 """DO-RL (§5): PPO picks each drone's direction per period, the plan selector (EPOS) its plan
 inside that direction. Evaluation flies the exported numpy policy; training is the torch
-learner's (`coordinator.do_rl`)."""
+learner's (`coordinator.do_rl_trainer`)."""
 
 from __future__ import annotations
 
@@ -47,6 +47,6 @@ def build_trainer(
 ) -> Trainer:
     """`dorl train --method do-rl`: the DO-RL trainer with plans chosen by the named selector."""
     # torch: ~2 s of import, paid only when training
-    from dorl_runtime.coordinator.do_rl import build_do_rl_trainer
+    from dorl_runtime.coordinator.do_rl_trainer import build_do_rl_trainer
 
     return build_do_rl_trainer(scenario, learner, values, NamedSelector.of(selector), out_dir, resume, tensorboard)

@@ -1,5 +1,5 @@
 """MAPPO (§6.2): PPO per minute on the timeslot world. Evaluation flies the exported numpy
-policy on `env.vecenv.TimeslotVecEnv`; training is the torch learner's (`coordinator.mappo`)."""
+policy on `env.vecenv.TimeslotVecEnv`; training is the torch learner's (`coordinator.mappo_trainer`)."""
 
 from __future__ import annotations
 
@@ -41,6 +41,6 @@ def build_trainer(
     """`dorl train --method mappo`. `selector` is taken so every method trains through one
     signature, and unused: MAPPO flies its own trajectories, no plan selection."""
     # torch: ~2 s of import, paid only when training
-    from dorl_runtime.coordinator.mappo import build_mappo_trainer
+    from dorl_runtime.coordinator.mappo_trainer import build_mappo_trainer
 
     return build_mappo_trainer(scenario, learner, values, out_dir, resume, tensorboard)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from dorl_runtime.env.episodes import EpisodeResult, summarise
-from dorl_runtime.methods import do_rl, epos, greedy, mappo
+from dorl_runtime.methods import do_rl, epos_baseline, greedy, mappo
 from dorl_runtime.methods.evaluation import EvalRequest, MethodError
 
 
@@ -33,7 +33,7 @@ METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("greedy", "each drone alone to its best predicted cell (§6.2)", greedy.evaluate),
-        Method("epos", "random directions and destinations, EPOS selection (§6.2)", epos.evaluate),
+        Method("epos", "random directions and destinations, EPOS selection (§6.2)", epos_baseline.evaluate),
         Method("do-rl", "PPO directions + EPOS plans (§5)", do_rl.evaluate, do_rl.build_trainer),
         Method("mappo", "PPO per minute on the timeslot world (§6.2)", mappo.evaluate, mappo.build_trainer),
     )

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from dorl_runtime.config import ScenarioConfig
-from dorl_runtime.coordinator.do_rl import policy_meta as scenario_meta
+from dorl_runtime.coordinator.do_rl_trainer import policy_meta as scenario_meta
 from dorl_runtime.coordinator.evaluators import MappoEvaluator
 from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.coordinator.trainer import Trainer
