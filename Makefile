@@ -21,8 +21,11 @@ $(STAMP): pyproject.toml
 demo: install
 	$(PY) -m dorl_runtime demo
 
+# One pytest-xdist worker per core; tests/conftest.py keeps the real swarms on one worker, one after
+# another (`make test TEST_WORKERS=0` runs everything in one process).
+TEST_WORKERS ?= auto
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 bench: install
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done

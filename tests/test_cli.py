@@ -1,6 +1,8 @@
 """Smoke tests: each CLI entry point in a real subprocess, tiny sizes."""
 
 import json
+import subprocess
+import sys
 
 import pytest
 from cli_helpers import dorl
@@ -48,3 +50,75 @@ def test_grid_build_refuses_a_geometry_it_cannot_honour():
     proc = dorl("traffic", "build", "--source", "grid", "--cell", "160", "--periods", "1", check=False)
     assert proc.returncode == 2
     assert "--cell" in proc.stderr and "--keep-dir" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# What a `--help` may import: the parser is built from argparse and the light modules that hold the
+# names it prints (methods/catalog.py, epos/cost_names.py, the agent's help line in agent/__init__.py),
+# and a command's options load only what they name (the agent options: agent/zconf.py and Zenoh).
+# benchmarks/bench_cli.py measures the start-up; this keeps the imports from creeping back.
+HEAVY = {"torch", "zenoh", "numpy", "scipy", "pydantic", "structlog", "rich", "yaml", "matplotlib", "asyncio",
+         "libsumo", "tensorboard"}
+NAME_MODULES = ("dorl_runtime.methods.catalog", "dorl_runtime.epos.cost_names")
+NAME_PACKAGES = {"dorl_runtime.methods", "dorl_runtime.epos", "dorl_runtime.agent"}  # their __init__ only
+ZENOH_COMMANDS = {"router", "agent", "swarm"}  # their options come from agent/options.py (Zenoh, ~35 ms)
+HELP_COMMANDS = ["", "demo", "traffic", "traffic build", "traffic info", "config", "epos", "epos run", "router",
+                 "agent", "swarm", "swarm up", "swarm run", "train", "evaluate", "experiment"]
+_IMPORTS_AFTER_HELP = (
+    "import json, sys\n"
+    "from dorl_runtime.cli.main import main\n"
+    "try:\n"
+    "    main(sys.argv[1:])\n"
+    "except SystemExit as e:\n"
+    "    assert e.code == 0, e.code\n"
+    "print(json.dumps(sorted(sys.modules)))\n"
+)
+
+
+def _modules_after(*argv: str) -> tuple[str, set[str]]:
+    proc = subprocess.run([sys.executable, "-c", _IMPORTS_AFTER_HELP, *argv], capture_output=True, text=True,
+                          timeout=60, check=True)
+    out, _, modules = proc.stdout.rstrip().rpartition("\n")
+    return out, set(json.loads(modules))
+
+
+def test_dorl_help_imports_no_subsystem():
+    out, modules = _modules_after("--help")
+    assert "usage: dorl" in out and "experiment" in out
+    assert not {m.split(".")[0] for m in modules} & HEAVY
+    ours = {m for m in modules if m.startswith("dorl_runtime.")} - NAME_PACKAGES
+    # the command modules and the names, nothing of the world, EPOS, agents, learner, methods, swarm or config
+    assert all(m.startswith(("dorl_runtime.cli",) + NAME_MODULES) for m in ours), sorted(ours)
+
+
+@pytest.mark.parametrize("command", HELP_COMMANDS[1:])
+def test_a_command_help_imports_only_what_its_options_need(command):
+    out, modules = _modules_after(*command.split(), "--help")
+    assert out.startswith(f"usage: dorl {command} ")
+    allowed = {"zenoh"} if command.split()[0] in ZENOH_COMMANDS else set()
+    assert not {m.split(".")[0] for m in modules} & (HEAVY - allowed)
+    # of the package: the command modules, the studies' table, the agent options (and their packages)
+    ours = {m for m in modules if m.startswith("dorl_runtime.")} - NAME_PACKAGES - {"dorl_runtime.experiments"}
+    allowed_ours = ("dorl_runtime.cli", "dorl_runtime.experiments.studies", "dorl_runtime.agent.options",
+                    "dorl_runtime.agent.zconf") + NAME_MODULES
+    assert all(m.startswith(allowed_ours) for m in ours), sorted(ours)
+
+
+def test_the_catalog_names_what_the_registry_runs():
+    """The help lists methods from methods/catalog.py; the registry attaches their entry points."""
+    from dorl_runtime.methods.catalog import LEARNING_METHODS, METHOD_DESCRIPTIONS
+    from dorl_runtime.methods.registry import METHODS
+
+    assert list(METHODS) == list(METHOD_DESCRIPTIONS)  # the order the help lists them in
+    assert LEARNING_METHODS == tuple(name for name, m in METHODS.items() if m.learns)
+
+
+def test_deferred_options_parse_as_before():
+    """A sub-command's options are added when it is parsed: nested actions and defaults included."""
+    from dorl_runtime.cli.main import build_parser
+
+    args = build_parser().parse_args(["epos", "run", "--dataset", "d", "--alpha", "0.1,0.2"])
+    assert (args.command, args.epos_command, args.dataset) == ("epos", "run", "d")
+    assert args.alpha == (0.1, 0.2) and args.engine == "fast"
+    assert callable(args.func)
+    args = build_parser().parse_args(["--log-json", "demo", "--seeds", "2"])
+    assert args.log_json and args.seeds == 2 and args.methods == "do-rl,epos,mappo,greedy" and callable(args.func)

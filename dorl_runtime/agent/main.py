@@ -13,9 +13,10 @@ import sys
 
 import zenoh
 
+from dorl_runtime.agent import AGENT_HELP
 from dorl_runtime.agent.keys import check_name
 from dorl_runtime.agent.options import (
-    AGENT_HELP, StartupError, add_agent_options, credentials_from_args, resolve_id, tls_from_args,
+    StartupError, add_agent_options, credentials_from_args, resolve_id, tls_from_args,
 )
 from dorl_runtime.agent.process import AgentOptions, run_agent
 from dorl_runtime.agent.runtime import AgentData

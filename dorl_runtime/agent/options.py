@@ -53,7 +53,6 @@ def tls_from_args(args: argparse.Namespace) -> TlsFiles | None:
 
 # --- the agent ----------------------------------------------------------------------------------
 
-AGENT_HELP = "Run one agent process (one drone) of a swarm."
 
 
 def add_agent_options(p: argparse.ArgumentParser) -> None:

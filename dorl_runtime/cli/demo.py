@@ -5,37 +5,34 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
-
-from rich.console import Console
-from rich.table import Table
+from typing import TYPE_CHECKING, Any
 
 from dorl_runtime.cli.errors import UserError
 from dorl_runtime.cli.experiment import policy_files
+from dorl_runtime.methods.catalog import COMPARED, LEARNING_METHODS
 from dorl_runtime.cli.options import add_config_options, config_from_args
-from dorl_runtime.config import ScenarioConfig
-from dorl_runtime.coordinator.numpy_policy import PolicyFileError
-from dorl_runtime.env.metrics import METRIC_NAMES
-from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
-from dorl_runtime.env.world import WorldError
-from dorl_runtime.experiments import figures
-from dorl_runtime.experiments.results import StudyResult, write_csv
-from dorl_runtime.experiments.runner import Settings, run_study, train_policy
-from dorl_runtime.experiments.studies import Point, Study
-from dorl_runtime.logs import get_logger
-from dorl_runtime.methods.registry import COMPARED, LEARNING_METHODS
-from dorl_runtime.methods.selectors import SelectorUnavailable
+
+if TYPE_CHECKING:
+    from dorl_runtime.config import ScenarioConfig
+    from dorl_runtime.experiments.results import StudyResult
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo",
         help="DO-RL vs EPOS, MAPPO and Greedy on the shipped dense testbed: table and figures.",
-        description="Loads the shipped dense testbed (no simulation needed), evaluates DO-RL and MAPPO "
+        options=_add_options,
+    )
+    p.set_defaults(func=run)
+
+
+def _add_options(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Loads the shipped dense testbed (no simulation needed), evaluates DO-RL and MAPPO "
         "from the policies shipped with the package (trained by `dorl train`), EPOS and Greedy on the "
         "evaluation split, prints the SPEC §2 metrics (mean ± std over seeds) and writes the figures "
         "(metrics, trajectories of the first periods, battery left per period, energy per charging "
-        "station) to --out. --train trains DO-RL and MAPPO from scratch first (a short budget).",
+        "station) to --out. --train trains DO-RL and MAPPO from scratch first (a short budget)."
     )
     p.add_argument("--drones", type=int, default=None, help="Drones U (default 16).")
     p.add_argument("--periods", type=int, default=None, help="Periods T (default 8).")
@@ -54,10 +51,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-figures", action="store_true", help="Skip the figures (CSV and table only).")
     p.add_argument("--json", action="store_true", help="Print one JSON object instead of a table.")
     add_config_options(p)
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    # the testbed files, the world and the policies load numpy (~0.15 s) and more: paid by a run, not by --help
+    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
+    from dorl_runtime.env.world import WorldError
+    from dorl_runtime.methods.selectors import SelectorUnavailable
+
     cfg, methods, budget, policies = _options(args)
     out = Path(args.out)
     try:
@@ -94,6 +96,10 @@ def _options(args: argparse.Namespace) -> tuple[ScenarioConfig, tuple[str, ...],
 def _train_from_scratch(cfg: ScenarioConfig, values, methods: tuple[str, ...], budget: dict[str, int],
                         out: Path) -> dict[str, Path]:
     """--train: a policy per learning method, trained here into OUT/train-METHOD."""
+    # the study runner (every method, numpy, the world model): ~0.6 s of import, paid by a run, not by --help
+    from dorl_runtime.experiments.runner import train_policy
+    from dorl_runtime.logs import get_logger
+
     log = get_logger("demo")
     trained: dict[str, Path] = {}
     for m in (m for m in methods if m in LEARNING_METHODS):
@@ -110,6 +116,11 @@ def _train_from_scratch(cfg: ScenarioConfig, values, methods: tuple[str, ...], b
 def _evaluate(cfg: ScenarioConfig, methods: tuple[str, ...], seeds: int, policies: dict[str, Path],
               out: Path) -> StudyResult:
     """Every method on the scenario as a one-point study (its rows, summary and p-values)."""
+    # the study runner (every method, numpy, the world model): ~0.6 s of import, paid by a run, not by --help
+    from dorl_runtime.experiments.runner import Settings, run_study
+    from dorl_runtime.experiments.studies import Point, Study
+    from dorl_runtime.logs import get_logger
+
     label = Path(cfg.testbed).stem
     study = Study("demo", "testbed", f"dorl demo: {cfg.drones} drones, {cfg.periods} periods, {label} testbed",
                   lambda quick: [Point(label, label, cfg=cfg)], "")
@@ -122,6 +133,10 @@ def _evaluate(cfg: ScenarioConfig, methods: tuple[str, ...], seeds: int, policie
 def _write_files(res: StudyResult, out: Path, policies: dict[str, Path], train: bool, draw: bool) -> list[Path]:
     """demo.csv, demo_summary.csv, demo_pvalues.csv and, when drawn, the figures (after --train
     the training curves too); returns the figures."""
+    # the figures and results modules load numpy (~0.15 s): paid by a run, not by --help
+    from dorl_runtime.experiments import figures
+    from dorl_runtime.experiments.results import write_csv
+
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "demo.csv", res.rows)
     write_csv(out / "demo_summary.csv", res.summary)
@@ -138,6 +153,9 @@ def _write_files(res: StudyResult, out: Path, policies: dict[str, Path], train: 
 
 def _means(res: StudyResult) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, float]], dict[str, str]]:
     """Per method: every metric's mean, its std, and (learning methods) the policy flown."""
+    # the metrics module loads numpy (~0.15 s): paid by a run, not by --help
+    from dorl_runtime.env.metrics import METRIC_NAMES
+
     rows = {s["method"]: {m: s[f"{m}_mean"] for m in METRIC_NAMES} for s in res.summary}
     std = {s["method"]: {m: s[f"{m}_std"] for m in METRIC_NAMES} for s in res.summary}
     policies = {s["method"]: s["policy"] for s in res.summary if s["method"] in LEARNING_METHODS}
@@ -153,6 +171,11 @@ def _print_json(cfg: ScenarioConfig, seeds: int, res: StudyResult, figs: list[Pa
 
 
 def _print_table(cfg: ScenarioConfig, seeds: int, res: StudyResult, figs: list[Path], out: Path) -> None:
+    # rich's console and table (~0.1 s) and the metrics module (numpy): paid when the table is printed
+    from rich.console import Console
+    from rich.table import Table
+    from dorl_runtime.env.metrics import METRIC_NAMES
+
     rows, std, policies = _means(res)
     table = Table(title=f"{cfg.testbed} testbed, {cfg.drones} drones, {cfg.periods} periods (eval split), "
                         f"seeds {cfg.seed}..{cfg.seed + seeds - 1}: mean ± std")

@@ -1,16 +1,20 @@
 """The EPOS options, declared once for `dorl epos run`, `dorl swarm up` and `dorl swarm run`.
 
-The cost names offered are the EPOS core's own (`GLOBAL_COSTS`, `LOCAL_COSTS`); a name outside
-them is refused by `EposConfig`, whose message names the option, as one line (exit 2).
+The cost names offered are the EPOS core's own (`epos/cost_names.py`, which the help reads
+without numpy); a name outside them is refused by `EposConfig`,
+whose message names the option, as one line (exit 2).
 """
 
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.epos.costs import GLOBAL_COSTS, LOCAL_COSTS
-from dorl_runtime.epos.problem import EposConfig
+from dorl_runtime.epos.cost_names import GLOBAL_COSTS, LOCAL_COSTS
+
+if TYPE_CHECKING:
+    from dorl_runtime.epos.problem import EposConfig
 
 
 def weights(text: str) -> float | tuple[float, ...]:
@@ -38,6 +42,9 @@ def add_epos_options(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> No
 
 
 def epos_config_from_args(args: argparse.Namespace, timeout: float | None = None) -> EposConfig:
+    # the EPOS core's problem module loads numpy (~0.15 s): paid by a run, not by the EPOS commands' --help
+    from dorl_runtime.epos.problem import EposConfig
+
     try:
         return EposConfig(
             global_cost=args.global_cost, local_cost=args.local_cost, alpha=args.alpha, beta=args.beta,

@@ -6,30 +6,26 @@ import argparse
 import json
 from pathlib import Path
 
-from rich.console import Console
-from rich.table import Table
-
 from dorl_runtime.cli.errors import UserError
+from dorl_runtime.methods.catalog import METHOD_DESCRIPTIONS, METHOD_NAMES, SELECTOR_NAMES
 from dorl_runtime.cli.options import add_config_options, config_from_args
-from dorl_runtime.coordinator.numpy_policy import PolicyFileError
-from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
-from dorl_runtime.env.world import WorldError
-from dorl_runtime.logs import get_logger
-from dorl_runtime.methods.evaluation import EvalRequest, MethodError
-from dorl_runtime.methods.registry import METHODS, evaluate
-from dorl_runtime.methods.selectors import SELECTOR_NAMES, SelectorUnavailable
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    listed = "; ".join(f"{m.name}: {m.description}" for m in METHODS.values())
     p = sub.add_parser(
         "evaluate",
-        help=f"Evaluate a method ({', '.join(METHODS)}) on the evaluation split over several seeds.",
-        description="Runs one episode per seed 0..K-1 on the evaluation split (the last 20% of the "
-        f"testbed's periods) and prints every metric's mean and std over seeds. Methods: {listed}. "
-        "Without --checkpoint, a learning method uses the policy shipped with the package.",
+        help=f"Evaluate a method ({', '.join(METHOD_NAMES)}) on the evaluation split over several seeds.",
+        options=_add_options,
     )
-    p.add_argument("--method", required=True, help=f"One of {', '.join(METHODS)}.")
+    p.set_defaults(func=run)
+
+
+def _add_options(p: argparse.ArgumentParser) -> None:
+    listed = "; ".join(f"{name}: {description}" for name, description in METHOD_DESCRIPTIONS.items())
+    p.description = ("Runs one episode per seed 0..K-1 on the evaluation split (the last 20% of the "
+                     f"testbed's periods) and prints every metric's mean and std over seeds. Methods: {listed}. "
+                     "Without --checkpoint, a learning method uses the policy shipped with the package.")
+    p.add_argument("--method", required=True, help=f"One of {', '.join(METHOD_NAMES)}.")
     p.add_argument("--checkpoint", default=None, metavar="F", help="A policy .npz, or a `dorl train` run folder.")
     p.add_argument("--testbed", default=None, help="dense, sparse or an .npz path (default dense).")
     p.add_argument("--drones", type=int, default=None, help="Drones U (default 16).")
@@ -41,10 +37,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--json", action="store_true", help="Print one JSON object {method, seeds, metrics}.")
     add_config_options(p)
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    # the method registry (every method, numpy, the world model: ~0.8 s) and rich: paid by a run, not by --help
+    from rich.console import Console
+    from rich.table import Table
+    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
+    from dorl_runtime.env.world import WorldError
+    from dorl_runtime.logs import get_logger
+    from dorl_runtime.methods.evaluation import EvalRequest, MethodError
+    from dorl_runtime.methods.registry import METHODS, evaluate
+    from dorl_runtime.methods.selectors import SelectorUnavailable
+
     if args.method not in METHODS:
         raise UserError(f"unknown method {args.method!r}; choose one of {', '.join(METHODS)}")
     if args.seeds < 1:

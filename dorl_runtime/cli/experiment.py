@@ -8,25 +8,27 @@ import time
 from pathlib import Path
 
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.experiments import figures
-from dorl_runtime.experiments.results import markdown_table
-from dorl_runtime.experiments.runner import Settings, run_study, write_study
-from dorl_runtime.experiments.studies import STUDIES
-from dorl_runtime.logs import get_logger
-from dorl_runtime.methods.registry import COMPARED, LEARNING_METHODS
-from dorl_runtime.methods.selectors import SELECTOR_NAMES
+from dorl_runtime.methods.catalog import COMPARED, LEARNING_METHODS, SELECTOR_NAMES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    listed = "; ".join(f"{s.name}: {s.description}" for s in STUDIES.values())
     p = sub.add_parser(
         "experiment",
         help="Run one of the paper's studies (density, periods, cells, stations, vehicles, fixed-density, overall).",
-        description="Evaluates DO-RL, EPOS, MAPPO and Greedy on the evaluation split for seeds 0..K-1 at each "
-        "value of the study's parameter and writes NAME.csv (per seed), NAME_summary.csv (mean, std), "
-        "NAME_pvalues.csv (Mann-Whitney U, DO-RL vs each baseline), NAME.md and PNG figures to --out. "
-        f"Studies: {listed}; 'all' runs every study.",
+        options=_add_options,
     )
+    p.set_defaults(func=run)
+
+
+def _add_options(p: argparse.ArgumentParser) -> None:
+    # the studies' table (its dataclasses, every study's points): ~15 ms that `dorl --help` need not pay
+    from dorl_runtime.experiments.studies import STUDIES
+
+    listed = "; ".join(f"{s.name}: {s.description}" for s in STUDIES.values())
+    p.description = ("Evaluates DO-RL, EPOS, MAPPO and Greedy on the evaluation split for seeds 0..K-1 at each "
+                     "value of the study's parameter and writes NAME.csv (per seed), NAME_summary.csv (mean, std), "
+                     "NAME_pvalues.csv (Mann-Whitney U, DO-RL vs each baseline), NAME.md and PNG figures to --out. "
+                     f"Studies: {listed}; 'all' runs every study.")
     p.add_argument("name", choices=[*STUDIES, "all"], metavar="NAME", help=f"{', '.join(STUDIES)} or all.")
     p.add_argument("--quick", action="store_true",
                    help="Small version (few seeds, small sizes, short training where needed): minutes.")
@@ -46,7 +48,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--selector", default="auto", choices=list(SELECTOR_NAMES),
                    help="Plan selector of DO-RL (auto is epos).")
     p.add_argument("--json", action="store_true", help="Print a JSON summary (files, notes) at the end.")
-    p.set_defaults(func=run)
 
 
 def policy_files(items: list[str]) -> dict[str, Path]:
@@ -65,6 +66,13 @@ def policy_files(items: list[str]) -> dict[str, Path]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # the study runner (every method, numpy, the world model): ~0.6 s of import, paid by a run, not by --help
+    from dorl_runtime.experiments import figures
+    from dorl_runtime.experiments.results import markdown_table
+    from dorl_runtime.experiments.runner import Settings, run_study, write_study
+    from dorl_runtime.experiments.studies import STUDIES
+    from dorl_runtime.logs import get_logger
+
     log = get_logger("experiment")
     seeds = args.seeds if args.seeds is not None else (2 if args.quick else 5)
     if seeds < 1:

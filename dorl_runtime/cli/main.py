@@ -1,7 +1,10 @@
 """Entry point of the `dorl` console script.
 
-Every command module is imported here to register its sub-command; each keeps what is slow to
-import (torch, zenoh, scipy, matplotlib) inside its `run`, so `dorl --help` stays fast.
+Every command module is imported here to register its sub-command: its name and one-line help,
+with its options deferred until the command is used (cli/lazy.py). A command module imports only
+argparse-level things at its top and keeps what is slow to import (pydantic, numpy, rich, zenoh,
+torch, matplotlib) inside its `run`, so `dorl --help` and `dorl CMD --help` stay fast
+(benchmarks/bench_cli.py measures them).
 """
 
 from __future__ import annotations
@@ -23,8 +26,7 @@ from dorl_runtime.cli import (
     train,
 )
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.config import ConfigError
-from dorl_runtime.logs import configure_logging, get_logger
+from dorl_runtime.cli.lazy import CommandParser
 
 # the order `dorl --help` lists the commands in
 COMMANDS = (demo, traffic, config_cmd, epos, router, agent, swarm, train, evaluate, experiment)
@@ -36,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--log-json", action="store_true", help="Write logs as JSON lines.")
     parser.add_argument("--log-level", default="info", help="debug, info, warning or error.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=CommandParser)
     for module in COMMANDS:
         module.register(sub)
     return parser
@@ -45,15 +47,25 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # structlog: ~0.1 s of import, paid once a command runs, not by --help
+    from dorl_runtime.logs import configure_logging, get_logger
+
     configure_logging(args.log_json, args.log_level)
     try:
         return int(args.func(args) or 0)
-    except (UserError, ConfigError) as err:
+    except (UserError, *_config_errors()) as err:  # evaluated only once something was raised
         print(f"dorl: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         get_logger("dorl").warning("interrupted")
         return 130
+
+
+def _config_errors() -> tuple[type[Exception], ...]:
+    """config.py's ConfigError where the command loaded config.py (only then can one be raised):
+    the commands that never read a scenario (agent, router, swarm) do not pay its pydantic (~0.25 s)."""
+    config = sys.modules.get("dorl_runtime.config")
+    return (config.ConfigError,) if config is not None else ()
 
 
 if __name__ == "__main__":

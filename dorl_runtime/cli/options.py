@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
-from dorl_runtime.config import ScenarioConfig, apply_overrides, load_config
+if TYPE_CHECKING:
+    from dorl_runtime.config import ScenarioConfig
 
 
 def add_config_options(p: argparse.ArgumentParser) -> None:
@@ -21,6 +23,9 @@ def add_config_options(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace, **direct: object) -> ScenarioConfig:
     """File, then --set overrides, then the sub-command's own flags (those not None)."""
+    # config.py's pydantic: ~0.25 s of import, paid when a command reads its scenario, not by --help
+    from dorl_runtime.config import apply_overrides, load_config
+
     cfg = load_config(getattr(args, "config", None))
     overrides = list(getattr(args, "overrides", []) or [])
     overrides += [f"{k}={v}" for k, v in direct.items() if v is not None]

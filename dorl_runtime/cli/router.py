@@ -8,16 +8,18 @@ import tempfile
 import threading
 from pathlib import Path
 
-import zenoh
-
-from dorl_runtime.agent.options import StartupError, add_zenoh_options, credentials_from_args, tls_from_args
-from dorl_runtime.agent.zconf import ZenohOptions, open_session
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.logs import get_logger
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("router", help="Run a Zenoh router for a swarm (agents connect to it).")
+    p = sub.add_parser("router", help="Run a Zenoh router for a swarm (agents connect to it).", options=_add_options)
+    p.set_defaults(func=run)
+
+
+def _add_options(p: argparse.ArgumentParser) -> None:
+    # agent/options.py loads agent/zconf.py and Zenoh (~35 ms): paid by `dorl router`, not by `dorl --help`
+    from dorl_runtime.agent.options import add_zenoh_options
+
     p.add_argument(
         "--listen", action="append", default=[], metavar="ENDPOINT",
         help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default tcp/0.0.0.0:7447).",
@@ -31,10 +33,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="Dictionary of accepted `user:password` lines; by default the --user/--password pair.",
     )
     add_zenoh_options(p)
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    # Zenoh and structlog: imported by the router itself, not by every `dorl --help`
+    import zenoh
+    from dorl_runtime.agent.options import StartupError, credentials_from_args, tls_from_args
+    from dorl_runtime.agent.zconf import ZenohOptions, open_session
+    from dorl_runtime.logs import get_logger
+
     log = get_logger("dorl.router")
     try:
         creds = credentials_from_args(args)

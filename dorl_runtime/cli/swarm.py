@@ -3,29 +3,26 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import signal
 import sys
 from pathlib import Path
 
-import zenoh
-
-from dorl_runtime.agent.keys import check_name
-from dorl_runtime.agent.options import StartupError, add_zenoh_options, credentials_from_args
 from dorl_runtime.cli.epos_options import add_epos_options, epos_config_from_args
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.epos.dataset import agent_ids
-from dorl_runtime.swarm.faults import FaultPlanError, load_plan
-from dorl_runtime.swarm.report import render_text
-from dorl_runtime.swarm.scenario_dataset import dataset_from_scenario
-from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 
 EPOS_GROUP = "EPOS (as `dorl epos run`)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("swarm", help="Run a whole swarm on this machine: router, agents, runs, faults.")
+    sub.add_parser("swarm", help="Run a whole swarm on this machine: router, agents, runs, faults.",
+                   options=_add_options)
+
+
+def _add_options(p: argparse.ArgumentParser) -> None:
+    # agent/options.py loads agent/zconf.py and Zenoh (~35 ms): paid by `dorl swarm`, not by `dorl --help`
+    from dorl_runtime.agent.options import add_zenoh_options
+
     ssub = p.add_subparsers(dest="swarm_command", required=True, metavar="ACTION")
     up = ssub.add_parser("up", help="Start a router and N agents, run EPOS R times, report, stop.")
     up.add_argument("--agents", type=int, default=None,
@@ -68,6 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _agents_of(dataset: str, n: int | None) -> list[int]:
+    # the dataset module loads numpy (~0.15 s): paid by `swarm up`, not by --help
+    from dorl_runtime.epos.dataset import agent_ids
+
     if not Path(dataset).is_dir():
         raise UserError(f"--dataset {dataset}: not a folder")
     ids = list(agent_ids(dataset))
@@ -82,7 +82,13 @@ def _agents_of(dataset: str, n: int | None) -> list[int]:
 
 def run_remote(args: argparse.Namespace) -> int:
     # the orchestrator (asyncio, Zenoh session, agent runtime): ~100 ms of import every `dorl` would pay
+    import asyncio
+    import zenoh
+    from dorl_runtime.agent.keys import check_name
+    from dorl_runtime.agent.options import StartupError, credentials_from_args
     from dorl_runtime.swarm.orchestrator import swarm_up
+    from dorl_runtime.swarm.report import render_text
+    from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 
     if args.agents < 1 or args.runs < 1:
         raise UserError("--agents and --runs must be >= 1")
@@ -117,7 +123,12 @@ def run_remote(args: argparse.Namespace) -> int:
 
 def run_up(args: argparse.Namespace) -> int:
     # the orchestrator (asyncio, Zenoh session, agent runtime): ~100 ms of import every `dorl` would pay
+    import asyncio
+    from dorl_runtime.swarm.faults import FaultPlanError, load_plan
     from dorl_runtime.swarm.orchestrator import swarm_up
+    from dorl_runtime.swarm.report import render_text
+    from dorl_runtime.swarm.scenario_dataset import dataset_from_scenario
+    from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 
     if args.runs < 1:
         raise UserError(f"--runs {args.runs}: must be >= 1")

@@ -8,15 +8,14 @@ import shlex
 from pathlib import Path
 
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.env.traffic.build import build_grid, build_scenario, default_out
-from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed, save_testbed, testbed_info
-from dorl_runtime.logs import get_logger
-
-log = get_logger("dorl.traffic")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("traffic", help="Build or inspect traffic testbeds (required sensing values V[t,n,s]).")
+    sub.add_parser("traffic", help="Build or inspect traffic testbeds (required sensing values V[t,n,s]).",
+                   options=_add_options)
+
+
+def _add_options(p: argparse.ArgumentParser) -> None:
     tsub = p.add_subparsers(dest="traffic_command", required=True, metavar="ACTION")
 
     b = tsub.add_parser(
@@ -86,6 +85,12 @@ def _scenario_command(args: argparse.Namespace) -> str:
 
 
 def run_build(args: argparse.Namespace) -> int:
+    # the traffic builder and testbed files load numpy (~0.15 s) and structlog: paid by a build, not by --help
+    from dorl_runtime.env.traffic.build import build_grid, build_scenario, default_out
+    from dorl_runtime.env.traffic.testbed import TestbedError, save_testbed, testbed_info
+    from dorl_runtime.logs import get_logger
+
+    log = get_logger("dorl.traffic")
     source = args.source or ("grid" if args.net is None else None)
     try:
         if source == "grid":
@@ -128,6 +133,9 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def run_info(args: argparse.Namespace) -> int:
+    # the testbed files load numpy (~0.15 s): paid by `traffic info`, not by --help
+    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed, testbed_info
+
     try:
         tb = load_testbed(args.testbed)
     except TestbedError as err:

@@ -7,35 +7,29 @@ import csv
 import json
 import signal
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
-import yaml
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.config import ConfigError, apply_overrides, build_config, describe_fields
-from dorl_runtime.coordinator.learner_config import LearnerConfig, build_learner_config, learner_overrides
-from dorl_runtime.coordinator.numpy_policy import PolicyFileError
-from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
-from dorl_runtime.env.vecenv import WorkerError
-from dorl_runtime.env.world import WorldError
-from dorl_runtime.logs import get_logger
-from dorl_runtime.methods.registry import LEARNING_METHODS, METHODS
-from dorl_runtime.methods.selectors import SELECTOR_NAMES, SelectorUnavailable
+from dorl_runtime.methods.catalog import LEARNING_METHODS, SELECTOR_NAMES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
         help="Train DO-RL's direction policy with multi-agent PPO (CTDE).",
-        description="Trains on the training split of the testbed (first 80% of periods), "
+        options=_add_options,
+    )
+    p.set_defaults(func=run)
+
+
+def _add_options(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Trains on the training split of the testbed (first 80% of periods), "
         "evaluates on the evaluation split every learner.eval_interval episodes, and writes "
         "train.csv, eval.csv, TensorBoard events, checkpoint.pt (resumable) and policy.npz "
         "(what a drone runs) to --out. The configuration file holds scenario fields at the top "
-        "level and PPO fields in a [learner] table (`dorl train --show-learner` lists them).",
+        "level and PPO fields in a [learner] table (`dorl train --show-learner` lists them)."
     )
     p.add_argument("--method", default="do-rl", help=f"Method to train: {', '.join(LEARNING_METHODS)} (default do-rl).")
     p.add_argument("--config", metavar="FILE", help="TOML or YAML: scenario fields, plus a [learner] table.")
@@ -58,11 +52,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="No progress bar (logs only).")
     p.add_argument("--json", action="store_true", help="Print a JSON summary of the run at the end.")
     p.add_argument("--show-learner", action="store_true", help="List every learner field with its default and exit.")
-    p.set_defaults(func=run)
 
 
 def load_train_config(args: argparse.Namespace):
     """(ScenarioConfig, LearnerConfig) from --config, --set and the direct flags."""
+    # the scenario's and the learner's pydantic configurations (~0.25 s) and yaml: paid by training, not by --help
+    import tomllib
+    import yaml
+    from dorl_runtime.config import ConfigError, apply_overrides, build_config
+    from dorl_runtime.coordinator.learner_config import LearnerConfig, build_learner_config, learner_overrides
+
     scen: dict[str, Any] = {}
     learn: dict[str, Any] = {}
     if args.config:
@@ -107,6 +106,11 @@ def load_train_config(args: argparse.Namespace):
 
 
 def _progress(enabled: bool, total: int, done: int):
+    # rich's progress bar and console: ~0.1 s of import, paid by training, not by --help
+    from rich.console import Console
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                               TimeRemainingColumn)
+
     prog = Progress(
         TextColumn("[bold]train"),
         BarColumn(),
@@ -123,13 +127,25 @@ def _progress(enabled: bool, total: int, done: int):
 
 
 def run(args: argparse.Namespace) -> int:
+    # the learner's configuration: pydantic, ~0.25 s of import, paid by this command, not by --help
+    from dorl_runtime.config import describe_fields
+    from dorl_runtime.coordinator.learner_config import LearnerConfig
+
     if args.show_learner:
         for name, default, desc in describe_fields(LearnerConfig, "learner."):
             print(f"{name:28s} {default:>10s}  {desc}")
         return 0
 
-    # torch: ~2 s of import, paid only when training (not by --help or --show-learner)
+    # torch: ~2 s of import, paid only when training (not by --help or --show-learner); the method
+    # registry, testbeds and worlds (numpy, the world model: ~0.8 s) with it
+    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
     from dorl_runtime.coordinator.trainer import CHECKPOINT_FILE, CheckpointError, convergence_episode
+    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
+    from dorl_runtime.env.vecenv import WorkerError
+    from dorl_runtime.env.world import WorldError
+    from dorl_runtime.logs import get_logger
+    from dorl_runtime.methods.registry import METHODS
+    from dorl_runtime.methods.selectors import SelectorUnavailable
 
     if args.method not in LEARNING_METHODS:
         raise UserError(f"unknown method {args.method!r} for training; choose one of {', '.join(LEARNING_METHODS)}")

@@ -8,6 +8,21 @@
 - `dataset.read_dataset`: I-EPOS dataset folders; `selector.EposSelector`: the world model's selector.
 """
 
-from dorl_runtime.epos.problem import EposConfig, EposProblem, EposResult
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dorl_runtime.epos.problem import EposConfig, EposProblem, EposResult
 
 __all__ = ["EposConfig", "EposProblem", "EposResult"]
+
+
+def __getattr__(name: str):
+    # resolved on first use, so that a light module of the package (cost_names, which
+    # `dorl --help` reads) does not pay numpy's import through this file
+    if name in __all__:
+        from dorl_runtime.epos import problem  # numpy: ~0.1 s, only when EPOS is used
+
+        return getattr(problem, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-GLOBAL_COSTS = ("rmse", "var", "epos-rmse", "rss", "xcorr", "sqr")
-LOCAL_COSTS = ("disc", "index", "pref")
+from dorl_runtime.epos.cost_names import GLOBAL_COSTS, LOCAL_COSTS
+
 _EPS = 1e-10  # the reference's guard against a zero standard deviation or norm
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from dorl_runtime.epos import wire
 from dorl_runtime.epos.costs import GlobalCost, local_costs
-from dorl_runtime.epos.fast_sparse import SparseRun
+from dorl_runtime.epos.fast_sparse import SparseRun, reference_mode_fits
 from dorl_runtime.epos.kernels import (
     PlanBatch, Responses, StopRule, Weights, accept_children, accepted_children, children_objective,
     plan_objective, reservoir_argmin_rows, subtree_response, valid_combinations,
@@ -36,9 +36,11 @@ def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = 
     """The cores' result for this problem and config, computed without messages.
 
     Integer problems (sparse integer plans, integer goal) take the moment-based path of
-    `fast_sparse.py`; others the generic batched path below.
+    `fast_sparse.py`, under either arithmetic (under the reference's it recomputes near ties in
+    the reference's order, so it selects what the generic path selects); others the generic
+    batched path below.
     """
-    if problem.integral and problem.model(config).integral:
+    if problem.integral and (problem.model(config).integral or reference_mode_fits(problem, config)):
         sparse = SparseRun(problem, config)
         if measure_bytes:
             d = problem.dim

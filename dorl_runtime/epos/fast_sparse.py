@@ -40,6 +40,22 @@ from dorl_runtime.epos.rng import JavaRandomBank, agent_seed
 from dorl_runtime.epos.tree import Tree, order_members
 
 _SHORTCUT_LIMIT = float(2**40)  # squared errors below this stay distinct through /D and sqrt
+_EXACT_LIMIT = float(2**52)  # every moment and response value below this is an exact integer
+# near-tie band of the reference-arithmetic mode: candidates whose moment-form objective lies within
+# this (relative, plus as much absolute) of the running minimum are recomputed in the reference's
+# order; both forms' rounding errors are ~1e-13 relative, so anything outside the band compares
+# the same way in either (see `SparseRun` and docs/epos.md)
+_NEAR_TIE = 1e-6
+
+
+def reference_mode_fits(problem: EposProblem, config: EposConfig) -> bool:
+    """Whether `SparseRun` can give the reference arithmetic's selections for this problem: sparse
+    integer plans, an integer goal and every moment an exact integer (well below 2^53)."""
+    if not problem.integral:
+        return False
+    peak = max(float(np.abs(p.val).max()) for p in problem.plans)
+    goal = 0.0 if problem.goal is None else float(np.abs(problem.goal).max(initial=0.0))
+    return problem.dim * (2.0 * problem.agents * peak + goal) ** 2 < _EXACT_LIMIT
 
 
 class _Group:
@@ -60,18 +76,31 @@ class _Group:
         # plan indices re-based onto rows of `width` columns; padding points at column `dim`, a
         # scratch column that gathers read as 0 and scatters may dirty
         idx = batch.flat_idx - (np.arange(b - a) * (dim + 1))[:, None, None]
+        self.local_idx = idx  # (B, L, K) columns of each plan's values in its row
         self.gather_idx = idx + (np.arange(b - a) * width)[:, None, None]
         self.scatter_idx = self.gather_idx + a * width
         self.ext = np.zeros((b - a, width))  # the base, with a scratch column that stays 0
 
 
 class SparseRun:
-    """The fast path's run for an integer problem; `run()` gives the cores' result."""
+    """The fast path's run for an integer problem; `run()` gives the cores' result.
+
+    Under integer arithmetic (the drones') agents decide from the moments. Under the reference's
+    arithmetic (I-EPOS datasets of 0/1 or integer plans, `dorl epos run`) every candidate
+    response is still an exact integer vector — the same bits in either path — but the reference
+    rounds inside var, epos-rmse, xcorr and rss (rmse and sqr of integers are exact in both), and
+    candidates that tie exactly in the moments can differ by an ulp there, which decides I-EPOS's
+    argmin and tie draws. So the moments only sort the candidates out: those within `_NEAR_TIE`
+    of a running minimum of the argmin's scan are recomputed exactly as the reference computes
+    them (`GlobalCost.direct` on the dense response), and the scan runs on these values. A
+    candidate outside the band is above or below the running minimum in both arithmetics, so it
+    draws nothing and switches the same way: the selections are the reference's, to the bit.
+    """
 
     def __init__(self, problem: EposProblem, config: EposConfig) -> None:
         self.cfg = config
         self.model: GlobalCost = problem.model(config)
-        if not self.model.integral or not problem.integral:
+        if not problem.integral or not (self.model.integral or reference_mode_fits(problem, config)):
             raise ValueError("the sparse fast path needs an integer problem")
         self.order = order_members(problem.ids)
         index_of = {aid: i for i, aid in enumerate(problem.ids)}
@@ -90,6 +119,9 @@ class SparseRun:
         self.bits = combination_bits(self.k).astype(np.float64)  # (C, k)
         # decision groups: all leaves first (they need nothing from this iteration), then the
         # inner nodes depth by depth, deepest first; heap order makes each a block of positions
+        # plans laid out sparsely, with their moments, whichever arithmetic decides
+        layout = self.model if self.model.integral else GlobalCost.build(
+            self.model.name, self.model.goal, self.dim, integral=True)
         n_inner = int((tree.n_children > 0).sum())
         spans = [(n_inner, self.u)] if n_inner < self.u else []
         for lvl in reversed(tree.levels):
@@ -97,7 +129,7 @@ class SparseRun:
             if a < b:
                 spans.append((a, b))
         self.groups = [
-            _Group(a, b, PlanBatch.build(plans[a:b], local[a:b], self.model), tree, self.k, self.dim, self.width)
+            _Group(a, b, PlanBatch.build(plans[a:b], local[a:b], layout), tree, self.k, self.dim, self.width)
             for a, b in spans
         ]
         peak = max(float(np.abs(p.val).max()) for p in plans)
@@ -108,6 +140,8 @@ class SparseRun:
         # assembled from per-agent and per-plan parts (any order gives the same integer)
         self.sq_form = self.model.name in ("rmse", "sqr") and bound < _SHORTCUT_LIMIT
         self.shortcut = self.sq_form and not self.weighted
+        # reference arithmetic outside rmse/sqr: near ties are recomputed in the reference's order
+        self.refine = not self.model.integral and not self.sq_form
         for gr in self.groups:  # (Σp² − 2Σg·p)/2 per plan, folded once
             gr.half_plan_sq = 0.5 * (gr.batch.s2 - 2.0 * gr.batch.sw)
             gr.weights = Weights.of(self.alpha[gr.a : gr.b], self.beta[gr.a : gr.b])
@@ -148,6 +182,7 @@ class SparseRun:
         stop = StopRule(self.cfg, model)
         for it in range(self.cfg.iterations):
             fresh = it == 0
+            self.G = G
             n = self.n_fresh if fresh else self.n_full
             prev_sel = sel.copy()
             held_prev, new = held, spare
@@ -214,9 +249,15 @@ class SparseRun:
                 lc = self.bits @ (d @ self.lin_w)  # (B, C, 3): Σ, Σg·, ΣG· of each combination
                 obj = self.model.from_moments(gm[0] + lc[:, :, 0], gm[1] + 2.0 * lc[:, :, 2] + quad,
                                               gm[2] + lc[:, :, 1])
+            g = obj
             if self.weighted:
-                obj = self._weigh_combinations(gr, obj, nc, pc, gd, gq, n)
-            choice = reservoir_argmin_rows(obj + gr.combo_pad, self.bank, gr.pos)
+                obj = self._weigh_combinations(gr, g, nc, pc, gd, gq, n)
+            obj = obj + gr.combo_pad
+            if self.refine:
+                obj = self._refine(obj, g, lambda bs, cs: self._combination_vectors(d, bs, cs),
+                                   lambda g2: self._weigh_combinations(gr, g2, nc, pc, gd, gq, n) + gr.combo_pad
+                                   if self.weighted else g2 + gr.combo_pad)
+            choice = reservoir_argmin_rows(obj, self.bank, gr.pos)
             take = accepted_children(choice, k, gr.has)
         mine = agg[gr.a : gr.b]
         if fresh:
@@ -230,6 +271,42 @@ class SparseRun:
             acc = acc + chosen[:, j]
         mine[:, D + 1 :] = acc
         return take
+
+    def _combination_vectors(self, d: np.ndarray, bs: np.ndarray, cs: np.ndarray) -> np.ndarray:
+        """The responses G + Σ_{j∈S} d_j of combinations cs of nodes bs, dims-first (D, M); exact
+        integers, so the very vectors the reference forms as G − Σ prev + Σ combination."""
+        x = np.einsum("mk,mkd->md", self.bits[cs], d[bs])
+        x += self.G
+        return np.ascontiguousarray(x.T)
+
+    def _plan_vectors(self, gr: _Group, bs: np.ndarray, ls: np.ndarray) -> np.ndarray:
+        """The responses base + p of plans ls of agents bs, dims-first (D, M); exact integers."""
+        batch, D = gr.batch, self.dim
+        x = gr.ext[bs, : D + 1].copy()  # the base and its scratch column (padding lands there)
+        cols = gr.local_idx[bs, ls]  # (M, K), padded with D
+        x[np.arange(bs.size)[:, None], cols] += 1.0 if batch.val is None else batch.val[bs, ls]
+        return np.ascontiguousarray(x[:, :D].T)
+
+    def _refine(self, obj: np.ndarray, g: np.ndarray, vectors, weigh_again) -> np.ndarray:
+        """The objective with every near tie of the argmin's scan in the reference's arithmetic.
+
+        `obj` (B, M) is the moment-form objective (padding +inf), `g` the global costs it came
+        from; `vectors(bs, ms)` gives those candidates' responses, `weigh_again(g)` the objective
+        of global costs g. Marked: in each row with a candidate within the band of the running
+        minimum before it, every candidate at or below the highest such band — the near-tied
+        candidates and every running minimum they could be compared with in either arithmetic.
+        """
+        prior = np.minimum.accumulate(obj, axis=1)
+        prior = np.concatenate([np.full((obj.shape[0], 1), np.inf), prior[:, :-1]], axis=1)
+        band = _NEAR_TIE * (1.0 + np.abs(np.where(np.isfinite(prior), prior, 0.0)))
+        near = np.isfinite(obj) & (np.abs(obj - prior) <= band)
+        if not near.any():
+            return obj
+        ceiling = np.where(near, prior + band, -np.inf).max(axis=1, keepdims=True)
+        bs, ms = np.nonzero(np.isfinite(obj) & (obj <= ceiling))
+        g = np.array(g, dtype=np.float64)  # own copy: g may be a view the caller keeps
+        g[bs, ms] = self.model.direct(vectors(bs, ms), axis=0)
+        return weigh_again(g)
 
     def _from_sq(self, sq: np.ndarray) -> np.ndarray:
         """rmse or sqr from an exact squared error, as `GlobalCost.from_moments` computes them."""
@@ -269,10 +346,18 @@ class SparseRun:
                 b1 = np.add.reduce(base, axis=1)
                 obj = self.model.from_moments(b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2,
                                               bg[:, None] + batch.sw)
+            g = obj
+            local = None
             if self.weighted:
                 local = plan_local_sums(batch, prev_sel[a:b], np.array([gd, gq]), prev_agg[a:b, D + 1 :],
                                         mine[:, D + 1 :])
                 obj = weigh(obj, local, n[a:b], gr.weights)
+            if self.refine:
+                def weigh_again(g2, local=local):
+                    out = weigh(g2, local, n[a:b], gr.weights) if local is not None else g2
+                    return out if batch.valid is None else np.where(batch.valid, out, np.inf)
+                obj = self._refine(obj if batch.valid is None else np.where(batch.valid, obj, np.inf), g,
+                                   lambda bs, ls: self._plan_vectors(gr, bs, ls), weigh_again)
         if batch.valid is not None:
             obj = np.where(batch.valid, obj, np.inf)
         chosen = reservoir_argmin_rows(obj, self.bank, gr.pos)

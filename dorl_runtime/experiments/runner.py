@@ -34,7 +34,8 @@ from dorl_runtime.experiments.results import StudyResult, markdown_table, pvalue
 from dorl_runtime.experiments.studies import Point, Study
 from dorl_runtime.logs import get_logger
 from dorl_runtime.methods.evaluation import EvalRequest, MethodError, shipped_checkpoint
-from dorl_runtime.methods.registry import COMPARED, LEARNING_METHODS, METHODS, evaluate
+from dorl_runtime.methods.catalog import COMPARED, LEARNING_METHODS
+from dorl_runtime.methods.registry import METHODS, evaluate
 
 CITY_M = 1600.0  # side of the generated grid city's window (`dorl traffic build --source grid`)
 

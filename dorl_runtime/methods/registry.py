@@ -1,5 +1,5 @@
-"""Every method by name, with its entry points: the one table `dorl evaluate`, `dorl train`,
-`dorl demo` and `dorl experiment` read.
+"""Every method by name with its entry points, the one table `dorl evaluate`, `dorl train`,
+`dorl demo` and `dorl experiment` run methods through (names and descriptions: `catalog.py`).
 
 A method's `evaluate(EvalRequest) -> [EpisodeResult]` flies one episode per seed on the
 evaluation split; a learning method also has `build_trainer(scenario, learner, values, out_dir,
@@ -14,6 +14,7 @@ from typing import Any
 
 from dorl_runtime.env.episodes import EpisodeResult, summarise
 from dorl_runtime.methods import do_rl, epos_baseline, greedy, mappo
+from dorl_runtime.methods.catalog import METHOD_DESCRIPTIONS
 from dorl_runtime.methods.evaluation import EvalRequest, MethodError
 
 
@@ -29,18 +30,15 @@ class Method:
         return self.build_trainer is not None
 
 
-METHODS: dict[str, Method] = {
-    m.name: m
-    for m in (
-        Method("greedy", "each drone alone to its best predicted cell (§6.2)", greedy.evaluate),
-        Method("epos", "random directions and destinations, EPOS selection (§6.2)", epos_baseline.evaluate),
-        Method("do-rl", "PPO directions + EPOS plans (§5)", do_rl.evaluate, do_rl.build_trainer),
-        Method("mappo", "PPO per minute on the timeslot world (§6.2)", mappo.evaluate, mappo.build_trainer),
-    )
+_ENTRY_POINTS: dict[str, tuple[Callable[[EvalRequest], list[EpisodeResult]], Callable[..., Any] | None]] = {
+    "greedy": (greedy.evaluate, None),
+    "epos": (epos_baseline.evaluate, None),
+    "do-rl": (do_rl.evaluate, do_rl.build_trainer),
+    "mappo": (mappo.evaluate, mappo.build_trainer),
 }
-LEARNING_METHODS = tuple(name for name, m in METHODS.items() if m.learns)
-# the order studies run the methods and list them: DO-RL, the one the others are compared to, first
-COMPARED = ("do-rl", "epos", "mappo", "greedy")
+METHODS: dict[str, Method] = {
+    name: Method(name, description, *_ENTRY_POINTS[name]) for name, description in METHOD_DESCRIPTIONS.items()
+}
 
 
 def evaluate(name: str, req: EvalRequest) -> dict[str, Any]:

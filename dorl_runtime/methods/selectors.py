@@ -11,8 +11,7 @@ from dataclasses import dataclass
 
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.selection import PlanSelector, RandomSelector, SequentialGreedySelector
-
-SELECTOR_NAMES = ("auto", "epos", "sequential-greedy", "random")
+from dorl_runtime.methods.catalog import SELECTOR_NAMES
 
 
 class SelectorUnavailable(ValueError):

@@ -1,0 +1,68 @@
+"""Suite-wide set-up: the tests never write into the checkout, and the ones that must not share the
+cores with each other, or that share an expensive module fixture, stay on one pytest-xdist worker.
+
+`make test` runs the suite on pytest-xdist workers (`-n auto --dist loadgroup`); a plain
+`python3 -m pytest tests/test_x.py` runs in one process and only the working-folder guard applies.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+# Real swarms: a Zenoh router and agent processes whose failure detection runs on a 1 s liveliness
+# lease, fault plans timed in seconds, network namespaces. Two of them side by side on 2 cores can
+# starve an agent past its lease, so they run one after another, on one worker (the other worker
+# goes on with the rest of the suite).
+SWARM_GROUP = "swarm"
+SWARM_MODULES = {
+    "test_agent_process.py",
+    "test_swarm_cli.py",
+    "test_swarm_deploy.py",
+    "test_swarm_faults.py",
+    "test_swarm_netns.py",
+    "test_swarm_run.py",
+    "test_zenoh_auth.py",
+}
+SWARM_TESTS = {"test_examples.py::test_swarm_with_a_fault_plan"}
+# Modules whose module-scoped fixture costs seconds (a training run, a formed swarm, a trained
+# policy): every test of such a module goes to the same worker, so the fixture is made once.
+MODULE_GROUPS = {
+    "test_learner_cli.py",  # run_dir: a 4-episode `dorl train` subprocess
+    "test_learner_resume.py",  # uninterrupted: an 8-episode training run
+    "test_epos_engine.py",
+    "test_epos_reference.py",
+    "test_traffic_counting.py",  # road: netgenerate
+}
+
+
+def _group(item: pytest.Item) -> str | None:
+    name = item.path.name
+    base = item.nodeid.split("[", 1)[0]
+    if name in SWARM_MODULES or any(base.endswith(t) for t in SWARM_TESTS):
+        return SWARM_GROUP
+    if name in MODULE_GROUPS:
+        return name.removesuffix(".py")
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        group = _group(item)
+        if group is not None and item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(group))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _work_in_a_temporary_folder(tmp_path_factory: pytest.TempPathFactory):
+    """Run every test, and every command it starts, from a temporary folder: whatever writes to a
+    relative path (`dorl demo`'s default out/demo, `dorl train`'s runs/) lands there, never in
+    the checkout. The tests name the files they read by absolute paths."""
+    before = Path.cwd()
+    os.chdir(tmp_path_factory.mktemp("cwd"))
+    try:
+        yield
+    finally:
+        os.chdir(before)

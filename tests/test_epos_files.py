@@ -1,0 +1,96 @@
+"""`dorl epos run` on dataset files: the fast default selects what `--exact` (the reference path,
+bit-identical with I-EPOS) selects, on random datasets of every kind and every global cost."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dorl_runtime.epos.costs import GLOBAL_COSTS
+from dorl_runtime.epos.dataset import read_dataset, write_dataset
+from dorl_runtime.epos.fast import GenericRun, run_fast
+from dorl_runtime.epos.problem import EposConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _dataset(folder: Path, kind: str, agents: int, plans: int, dim: int, seed: int) -> Path:
+    rng = np.random.default_rng(seed)
+    data = {}
+    for a in range(agents):
+        n = int(rng.integers(1, plans + 1))  # ragged: agents with different plan counts
+        if kind == "dense":
+            values = rng.normal(size=(n, dim))
+        elif kind == "sparse":  # 0/1, a few ones: the I-EPOS drone-like files
+            values = np.zeros((n, dim))
+            for row in values:
+                row[rng.choice(dim, int(rng.integers(1, max(2, dim // 6) + 1)), replace=False)] = 1.0
+        else:  # integer counts, mostly zero
+            values = np.where(rng.random((n, dim)) < 0.15, rng.integers(1, 4, (n, dim)), 0).astype(np.float64)
+        data[a] = (values, np.round(rng.random(n), 3))
+    goal = rng.normal(0, 2, dim) if kind == "dense" else rng.integers(0, 3, dim).astype(np.float64)
+    return write_dataset(folder, data, goal)
+
+
+CASES = [(kind, cost, seed) for kind in ("dense", "sparse", "integer") for cost in GLOBAL_COSTS for seed in range(3)]
+
+
+@pytest.mark.parametrize("kind,cost,seed", CASES, ids=lambda v: str(v))
+def test_default_selects_what_exact_selects(tmp_path, kind, cost, seed):
+    rng = np.random.default_rng(seed)
+    agents, plans, dim = int(rng.integers(2, 40)), int(rng.integers(2, 24)), int(rng.integers(8, 120))
+    data = read_dataset(_dataset(tmp_path, kind, agents, plans, dim, 100 * seed + len(cost)))
+    weighted = seed == 2
+    config = EposConfig(global_cost=cost, iterations=12, arithmetic="reference", seed=seed,
+                        alpha=0.1 if weighted else 0.0, beta=0.3 if weighted else 0.0, children=2 + seed % 2)
+    exact = GenericRun(data.problem(), config).run(measure_bytes=True, run=0)  # today's `--exact` path
+    fast = run_fast(data.problem(sparse=True), config, measure_bytes=True)
+    assert fast.selected == exact.selected
+    assert fast.global_cost == exact.global_cost
+    assert fast.local_cost == exact.local_cost and fast.unfairness == exact.unfairness
+    assert (fast.messages, fast.bytes) == (exact.messages, exact.bytes)
+
+
+def test_many_exact_ties_resolved_as_the_reference_does(tmp_path):
+    # 0/1 plans with very few ones and a 0/1 goal: most candidates tie exactly in the moments and
+    # the reference's rounding decides; the default must follow it, iteration after iteration
+    rng = np.random.default_rng(5)
+    data = {a: ((np.eye(60)[rng.choice(60, (16, 2))].sum(axis=1) > 0).astype(float), np.zeros(16)) for a in range(24)}
+    folder = write_dataset(tmp_path, data, (rng.random(60) < 0.3).astype(float))
+    ds = read_dataset(folder)
+    for cost in ("var", "epos-rmse", "xcorr", "rss"):
+        config = EposConfig(global_cost=cost, iterations=15, arithmetic="reference")
+        exact = GenericRun(ds.problem(), config).run(measure_bytes=False, run=0)
+        fast = run_fast(ds.problem(sparse=True), config)
+        assert fast.selected == exact.selected and fast.global_cost == exact.global_cost
+
+
+def test_integer_arithmetic_is_unchanged_by_the_reference_mode(tmp_path):
+    # the drones' arithmetic (auto on sparse integer plans) still decides from moments alone
+    ds = read_dataset(_dataset(tmp_path, "sparse", 12, 8, 40, 3))
+    problem = ds.problem(sparse=True)
+    auto = EposConfig(global_cost="var", iterations=8)
+    assert problem.model(auto).integral
+    integer = run_fast(problem, auto)
+    again = run_fast(problem, dataclasses.replace(auto, arithmetic="integer"))
+    assert integer.selected == again.selected
+
+
+_ENTRY = "import sys; from dorl_runtime.cli.main import main; sys.exit(main(sys.argv[1:]))"
+
+
+def test_cli_default_and_exact_agree(tmp_path):
+    folder = _dataset(tmp_path, "sparse", 20, 10, 64, 9)
+    outs = []
+    for extra in ((), ("--exact",)):
+        proc = subprocess.run([sys.executable, "-c", _ENTRY, "epos", "run", "--dataset", str(folder), "--global-cost",
+                               "epos-rmse", "--iterations", "8", "--json", *extra],
+                              capture_output=True, text=True, cwd=ROOT, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        outs.append(json.loads(proc.stdout))
+    for key in ("selected", "global_cost", "local_cost", "unfairness", "messages", "bytes"):
+        assert outs[0][key] == outs[1][key]
