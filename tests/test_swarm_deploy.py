@@ -74,7 +74,7 @@ def test_deploy_has_the_expected_roles():
 
 @pytest.mark.parametrize("where, argv", deploy_commands(), ids=lambda v: v if isinstance(v, str) else " ".join(v[:4]))
 def test_every_deploy_command_line_is_accepted(where, argv):
-    from dorl_runtime.agent.main import standalone_parser
+    from dorl_runtime.agent.command_line import standalone_parser
 
     parser = standalone_parser() if argv[:3] == LEAN_AGENT else build_parser()
     try:

@@ -11,6 +11,6 @@ import sys
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from dorl_runtime.agent.main import main  # noqa: E402  (after the BLAS settings: numpy reads them at import)
+from dorl_runtime.agent.command_line import main  # noqa: E402  (after the BLAS settings: numpy reads them at import)
 
 sys.exit(main())

@@ -1,6 +1,6 @@
 """`dorl agent`: one drone agent process that joins a swarm through a Zenoh router.
 
-The options (`agent/options.py`) and the process (`agent/main.py`) live in the agent package,
+The options (`agent/options.py`) and the process (`agent/command_line.py`) live in the agent package,
 which `python -m dorl_runtime.agent` runs without the rest of the CLI; this is the same agent
 as a sub-command.
 """
@@ -27,7 +27,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # the agent process (asyncio, Zenoh session, EPOS core): ~100 ms of import every `dorl` would pay
-    from dorl_runtime.agent.main import run as run_agent_process
+    from dorl_runtime.agent.command_line import run as run_agent_process
     from dorl_runtime.agent.options import StartupError
 
     try:

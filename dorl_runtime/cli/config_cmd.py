@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from dorl_runtime.cli.options import add_config_options, config_from_args
+from dorl_runtime.cli.config_options import add_config_options, config_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 from dorl_runtime.cli.errors import UserError
 from dorl_runtime.cli.experiment import policy_files
 from dorl_runtime.methods.catalog import COMPARED, LEARNING_METHODS
-from dorl_runtime.cli.options import add_config_options, config_from_args
+from dorl_runtime.cli.config_options import add_config_options, config_from_args
 
 if TYPE_CHECKING:
     from dorl_runtime.config import ScenarioConfig

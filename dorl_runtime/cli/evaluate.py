@@ -8,7 +8,7 @@ from pathlib import Path
 
 from dorl_runtime.cli.errors import UserError
 from dorl_runtime.methods.catalog import METHOD_DESCRIPTIONS, METHOD_NAMES, SELECTOR_NAMES
-from dorl_runtime.cli.options import add_config_options, config_from_args
+from dorl_runtime.cli.config_options import add_config_options, config_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
