@@ -123,3 +123,14 @@ def test_files_that_are_not_agents_are_ignored(tmp_path):
     assert agent_ids(folder) == (1, 3)
     assert read_dataset(folder).ids == (1, 3)
     assert plans_path(folder, 3).name == "agent_3.plans"
+
+
+def test_files_that_are_not_text_name_file_and_line(tmp_path):
+    folder = _write(tmp_path / "d", {0: "0:1,0\n", 1: "0:1,0\n1:0,1\n"}, target="1,1")
+    (folder / "agent_1.plans").write_bytes(b"0:1,0\n1:0,\xff1\n")
+    with pytest.raises(DatasetError, match=r"agent_1\.plans:2: not UTF-8 text \(byte 0xff\)"):
+        read_dataset(folder)
+    (folder / "agent_1.plans").write_text("0:1,0\n")
+    (folder / "goal.target").write_bytes(b"\x00\x00\xfe\xff")
+    with pytest.raises(DatasetError, match=r"goal\.target:1: not UTF-8 text"):
+        read_dataset(folder)

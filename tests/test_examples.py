@@ -105,17 +105,19 @@ def test_swarm_with_a_fault_plan(tmp_path):
     assert len(runs) == 2, report
     # GIVEN agent 1 killed and agent 2 frozen in run 0: the run completes with the other three
     first, second = runs
-    assert first.startswith("0: completed with 3 agents"), report
+    assert first.startswith("0: completed with 3 of 5 agents"), report
     iterations = re.search(r"\((\d+) iterations, \d+ redone\)", first)
     assert iterations and int(iterations[1]) >= 300, report  # a repaired iteration may be redone
-    assert "fault-free run, same seed: final global cost" in first
-    kill = re.search(r"fault #1 kill \[1\]: applied; detect ([\d.]+) s, view agreed ([\d.]+) s", first)
-    freeze = re.search(r"fault #2 freeze \[2\]: applied; detect ([\d.]+) s, view agreed ([\d.]+) s", first)
+    assert "fault-free run, same seed, 5 agents: final global cost" in first
+    kill = re.search(r"fault #1 kill \[1\]: applied at [\d.]+ s, iteration (\d+); detect ([\d.]+) s, view agreed ([\d.]+) s", first)
+    freeze = re.search(r"fault #2 freeze \[2\]: applied at [\d.]+ s, iteration (\d+); detect ([\d.]+) s, view agreed ([\d.]+) s", first)
     assert kill and freeze, report
-    assert float(kill[1]) < 3.0  # a dead socket is seen at once
-    assert 0.5 < float(freeze[1]) < 6.0  # a frozen agent only once its 1 s lease runs out
+    assert abs(int(kill[1]) - 3) <= 1 and abs(int(freeze[1]) - 10) <= 1, report  # each lands when planned
+    assert float(kill[2]) < 3.0  # a dead socket is seen at once
+    assert 0.5 < float(freeze[2]) < 6.0  # a frozen agent only once its 1 s lease runs out
     # THEN the thawed agent takes part in run 1, the killed one does not, and nothing is left running
-    assert second.startswith("1: completed with 4 agents"), report
+    assert second.startswith("1: completed with 4 of 4 agents"), report
+    assert "agent 1 missing at start: process exited" in second, report
     assert len(list((out / "logs").glob("agent-*.log"))) == 5, "every agent's log kept"
     assert processes_mentioning(str(out)) == []
 

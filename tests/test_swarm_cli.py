@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from cli_helpers import processes_mentioning
+from cli_helpers import dorl, processes_mentioning
 
 from dorl_runtime.swarm.children import dorl_command
 from dorl_runtime.swarm.synthetic import write_synthetic_dataset
@@ -115,3 +115,74 @@ def test_swarm_up_with_a_fault_plan(tmp_path):
     assert fault["agents"][0] not in run["survivors"]
     assert 0 <= fault["detect_s"] <= fault["resume_s"] <= fault["repair_s"] < 10
     assert run["fault_free_global_cost"] is not None and run["cost_vs_fault_free"] is not None
+
+
+# Every case below used to start a router and agents and end 60-120 s later in "swarm did not
+# form" or "run timed out" (or a traceback); each is now one line, exit 2, before any process starts.
+def _bad_datasets(root: Path) -> dict[str, tuple[list[str], str]]:
+    ds = write_synthetic_dataset(root / "ds", agents=2, plans=2, dim=8)
+
+    def variant(name: str, files: dict[str, bytes]) -> str:
+        d = write_synthetic_dataset(root / name, agents=2, plans=2, dim=8)
+        for fname, data in files.items():
+            (d / fname).write_bytes(data)
+        return str(d)
+
+    return {
+        "malformed": (["--dataset", variant("malformed", {"agent_1.plans": b"1:1,1,1,1,1,1,1,1\ngarbage\n"})],
+                      "agent_1.plans:2: expected 'cost:v0,v1,...'"),
+        "binary": (["--dataset", variant("binary", {"agent_1.plans": b"1:1,1\n\x7fELF\x02\x01\xff\xfe\x00"})],
+                   "agent_1.plans:2: not UTF-8 text"),
+        "plans 0": (["--dataset", str(ds), "--plans", "0"], "--plans 0: must be >= 1"),
+        "no --target": (["--dataset", variant("twotargets", {"other.target": b"1,1,1,1,1,1,1,1\n"})],
+                        "several target files (goal.target, other.target); choose one with --target"),
+        "missing --target": (["--dataset", str(ds), "--target", str(root / "nope.target")],
+                             "nope.target: no such file"),
+        "unequal plans": (["--dataset", variant("unequal", {"agent_1.plans": b"1:1,1,1\n"})],
+                          "agent_1.plans: plans have 3 values, agent_0.plans has 8"),
+        "short target": (["--dataset", variant("shorttarget", {"goal.target": b"1,2,3\n"})],
+                         "goal.target: the target has 3 values, plans have 8"),
+        "log dir": (["--dataset", str(ds), "--log-dir", str(root / "missing" / "logs")],
+                    "--log-dir " + str(root / "missing" / "logs") + ": no such folder"),
+        "seed": (["--dataset", str(ds), "--seed", str(2**64)], "--seed 18446744073709551616: must be in"),
+        "lease 0": (["--dataset", str(ds), "--lease-ms", "0"], "--lease-ms 0: must be >= 100"),
+        "run timeout 0": (["--dataset", str(ds), "--run-timeout", "0"], "--run-timeout 0.0: must be a positive"),
+        "run timeout -5": (["--dataset", str(ds), "--run-timeout", "-5"], "--run-timeout -5.0: must be a positive"),
+        "ready timeout nan": (["--dataset", str(ds), "--ready-timeout", "nan"], "--ready-timeout nan: must be"),
+    }
+
+
+BAD_CASES = ["malformed", "binary", "plans 0", "no --target", "missing --target", "unequal plans",
+             "short target", "log dir", "seed", "lease 0", "run timeout 0", "run timeout -5", "ready timeout nan"]
+
+
+@pytest.mark.parametrize("case", BAD_CASES)
+def test_swarm_up_checks_inputs_before_starting_anything(tmp_path, case):
+    args, words = _bad_datasets(tmp_path)[case]
+    t0 = time.monotonic()
+    res = dorl("swarm", "up", *args, "--iterations", "2", check=False, timeout=60)
+    assert res.returncode == 2, res.stderr
+    assert words in res.stderr and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "did not" not in res.stderr  # refused up front: no router or agent was started
+    assert time.monotonic() - t0 < 20
+
+
+def test_fault_plans_that_would_be_dropped_or_are_not_text(tmp_path):
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=2, plans=2, dim=8)
+    late = tmp_path / "late.toml"
+    late.write_text('[[fault]]\naction = "kill"\nat_iteration = 1\nrun = 5\nagents = [0]\n')
+    res = dorl("swarm", "up", "--dataset", str(ds), "--runs", "1", "--faults", str(late), check=False, timeout=60)
+    assert res.returncode == 2 and f"{late}: fault #1 (kill) is for run 5, but --runs 1" in res.stderr
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"seed = 1 # \xff\n")
+    res = dorl("swarm", "up", "--dataset", str(ds), "--faults", str(binary), check=False, timeout=60)
+    assert res.returncode == 2 and f"{binary}: not UTF-8 text" in res.stderr, res.stderr
+
+
+def test_swarm_run_checks_its_numbers_first():
+    # a router that is not there: the checks come before any connection is tried
+    for args, words in [(["--run-timeout", "0"], "--run-timeout 0.0"), (["--seed", str(-2**63 - 1)], "--seed"),
+                        (["--plans", "0"], "--plans 0"), (["--lease-ms", "50"], "--lease-ms 50")]:
+        res = dorl("swarm", "run", "--connect", "tcp/127.0.0.1:9", "--agents", "2", *args, check=False, timeout=60)
+        assert res.returncode == 2 and words in res.stderr, res.stderr

@@ -89,3 +89,72 @@ def test_fault_experiment_random_victims(tmp_path):
         assert all(f.applied_t is not None for f in r.faults)
         assert r.fault_free_global_cost is not None
     assert len(reports[2].survivors) == 15
+
+
+def test_faults_land_when_planned_and_unreached_ones_say_so(dataset):
+    # GIVEN a kill planned at iteration 20, and two faults the run never reaches
+    k = 20
+    plan = parse_plan({"fault": [
+        {"action": "kill", "at_iteration": k, "agents": [1]},
+        {"action": "kill", "at_iteration": 10_000, "agents": [2]},
+        {"action": "freeze", "at_s": 3_600, "agents": [3]},
+    ]}, list(range(AGENTS)))
+    cfg = EposConfig(iterations=150, seed=4, timeout=1.0)
+    spec = SwarmSpec(str(dataset), list(range(AGENTS)), cfg, faults=plan, run_timeout_s=90)
+    (report,) = _run(spec, 1)
+    out = report.to_json()
+    kill, late, frozen = out["faults"]
+    # THEN the kill landed at iteration k, give or take the iteration in flight
+    assert kill["applied"] and kill["in_run"] is True
+    assert abs(kill["landed_iteration"] - k) <= 1, kill
+    assert kill["landed_s"] is not None and 0 < kill["landed_s"] < report.wall_s
+    # AND the faults never reached are reported as such, with the reason
+    for f in (late, frozen):
+        assert f["applied"] is False and f["reason"].startswith("not reached"), f
+    assert report.completed and report.stop_reason == "completed"
+    assert report.survivors == [0, 2, 3, 4, 5, 6, 7]
+    # AND every figure says what it counts: selections keyed by agent id, the dead agent's
+    # selections unknown (not -1), its messages named as not counted
+    assert out["members"] == list(range(AGENTS)) and out["selected_agents"] == list(range(AGENTS))
+    by_agent = out["selected_by_agent"]
+    assert set(by_agent) == {str(a) for a in range(AGENTS)}
+    assert all(p is None for p in by_agent["1"])
+    assert by_agent["0"] == [row[0] for row in report.selected]
+    assert out["messages_uncounted_agents"] == [1]
+    assert out["fault_free_agents"] == list(range(AGENTS))
+    assert out["cost_vs_fault_free_agents"] == report.survivors
+    assert out["fault_free_survivors_global_cost"] is not None
+
+
+def test_losing_half_the_swarm_ends_with_lost_majority(dataset):
+    # GIVEN a plan that kills half the swarm at iteration 5 (the root, 7, stays)
+    plan = parse_plan({"fault": [{"action": "kill", "at_iteration": 5, "agents": [0, 1, 2, 3]}]},
+                      list(range(AGENTS)))
+    cfg = EposConfig(iterations=300, seed=6, timeout=1.0)
+    spec = SwarmSpec(str(dataset), list(range(AGENTS)), cfg, faults=plan, run_timeout_s=80)
+    (report,) = _run(spec, 1)
+    # THEN the run stops soon (not at the run timeout), says why, and keeps what it reached
+    assert not report.completed
+    assert report.stop_reason.startswith("lost majority"), report.stop_reason
+    assert report.wall_s < 40
+    assert report.iterations_reached >= 5 and len(report.global_cost) >= 5
+    assert report.survivors == [4, 5, 6, 7]
+    assert report.to_json()["faults"][0]["applied"] is True
+
+
+def test_fault_free_cost_is_over_the_agents_that_ran(dataset):
+    # GIVEN a swarm of 4 of the folder's 8 agents, with a fault (never reached) so that the
+    # fault-free reference is computed
+    from dorl_runtime.swarm.orchestrator import fault_free_cost
+
+    plan = parse_plan({"fault": [{"action": "kill", "at_iteration": 10_000, "agents": [1]}]}, list(range(AGENTS)))
+    cfg = EposConfig(iterations=40, seed=8, timeout=1.0)
+    spec = SwarmSpec(str(dataset), list(range(4)), cfg, faults=plan, run_timeout_s=60)
+    (report,) = _run(spec, 1)
+    # THEN the reference is EPOS over the same four agents, not over the whole folder
+    assert report.completed and report.fault_free_agents == list(range(4))
+    four = fault_free_cost(str(dataset), None, None, cfg, tuple(range(4)))
+    assert report.fault_free_global_cost == four
+    assert four != fault_free_cost(str(dataset), None, None, cfg, tuple(range(AGENTS)))
+    assert report.global_cost[-1] == four  # no fault landed: the swarm is its own reference
+    assert report.cost_vs_fault_free() == 0.0

@@ -88,3 +88,28 @@ def test_delay_and_loss_slow_the_run_but_change_no_selection(tmp_path):
     assert faulty.selected == clean.selected
     lat = lambda r: sorted(b - a for a, b in zip(r.iteration_t, r.iteration_t[1:]))[len(r.iteration_t) // 2]
     assert lat(faulty) > lat(clean) + 0.025  # at least one delayed hop more per iteration
+
+
+def test_a_delayed_agent_is_in_the_next_run(tmp_path):
+    # GIVEN eight agents and a delay on one agent's link through run 0 (a relay on kernels
+    # without netem, served by the orchestrator's loop), while the fault-free reference is computed
+    agents = 8
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=agents, plans=16, dim=96, seed=4)
+    plan = parse_plan({"fault": [{"action": "delay", "at_iteration": 3, "agents": [3], "delay_ms": 50}]},
+                      list(range(agents)))
+    cfg = EposConfig(iterations=60, seed=2, timeout=2.0)
+    spec = SwarmSpec(str(ds), list(range(agents)), cfg, faults=plan, run_timeout_s=90)
+
+    async def go():
+        async with Swarm(spec) as sw:
+            return await sw.run(), await sw.run()
+
+    first, second = asyncio.run(go())
+    # THEN the delayed agent stays a member: run 0 ends with all eight, and run 1 starts on a
+    # fresh, complete view of all eight (nobody dropped out while the loop was busy)
+    assert first.completed and first.survivors == list(range(agents))
+    assert first.faults[0].applied_t is not None and first.faults[0].in_run
+    assert abs(first.faults[0].landed_iteration - 3) <= 1
+    assert first.fault_free_global_cost is not None and first.cost_vs_fault_free() is not None
+    assert second.completed and second.members == list(range(agents)) and second.missing_at_start == {}
+    assert second.survivors == list(range(agents))

@@ -9,10 +9,16 @@ southern eastbound lane (y = −1.6) is outside. Vehicles of type `exact` drive 
 
 from __future__ import annotations
 
+import gzip
 import json
+import re
+import shlex
+import subprocess
+import time
 
 import numpy as np
 import pytest
+from cli_helpers import dorl
 
 from dorl_runtime.cli.main import main
 from dorl_runtime.logs import configure_logging
@@ -21,6 +27,7 @@ from dorl_runtime.env.traffic.counting import count_vehicles
 from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
 from dorl_runtime.env.traffic.tools import run_tool
 from dorl_runtime.env.traffic.window import net_bounds, window_in_net
+from dorl_runtime.swarm.children import dorl_command
 
 ROUTES = """<routes>
   <vType id="exact" sigma="0" speedDev="0" maxSpeed="10" accel="100" decel="100" length="5"/>
@@ -205,3 +212,88 @@ def test_cli_window_outside_exit_2(road, capsys):
                "--origin=5000,5000", "--size", "200", "--no-progress"])
     assert rc == 2
     assert "outside the network bounds" in capsys.readouterr().err
+
+
+# --- inputs checked before the city is generated or SUMO starts (real `dorl` processes) ------------
+
+
+def _truncated_gz(src, dst):
+    data = gzip.compress(src.read_bytes())
+    dst.write_bytes(data[: len(data) // 2])
+    return str(dst)
+
+
+@pytest.mark.parametrize("case", ["net.gz", "rou.gz", "cell nan", "size inf", "warmup nan", "step 0.7", "step nan"])
+def test_cli_build_refuses_bad_input_first(road, tmp_path, case):
+    net, rou = str(road / "road.net.xml"), str(road / "road.rou.xml")
+    base = ["--size", "1000,200", "--periods", "1", "--no-progress", "--out", str(tmp_path / "o.npz")]
+    argv, words = {
+        "net.gz": (["--net", _truncated_gz(road / "road.net.xml", tmp_path / "t.net.xml.gz"), "--routes", rou],
+                   "t.net.xml.gz is truncated"),
+        "rou.gz": (["--net", net, "--routes", _truncated_gz(road / "road.rou.xml", tmp_path / "t.rou.xml.gz")],
+                   "t.rou.xml.gz is truncated"),
+        "cell nan": (["--net", net, "--routes", rou, "--cell", "nan"], "--cell nan: must be a positive number"),
+        "size inf": (["--net", net, "--routes", rou, "--size", "inf"], "--size 'inf': expected positive finite"),
+        "warmup nan": (["--net", net, "--routes", rou, "--warmup", "nan"], "--warmup nan: must be a number"),
+        "step 0.7": (["--net", net, "--routes", rou, "--step-length", "0.7"],
+                     "--step-length 0.7: 60 s must be a whole number of steps"),
+        "step nan": (["--source", "grid", "--step-length", "nan"], "--step-length nan: must be in (0, 1]"),
+    }[case]
+    t0 = time.monotonic()
+    res = dorl("traffic", "build", *([] if "grid" in argv else base), *argv, check=False, timeout=60)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    err = res.stderr.strip().splitlines()
+    assert len(err) == 1 and words in err[0], res.stderr
+    assert time.monotonic() - t0 < 15 and not (tmp_path / "o.npz").exists()
+
+
+def test_cli_rebuild_command_and_clock_from_the_scenario(road, tmp_path):
+    # GIVEN a scenario that begins at 16:00, built from its own folder with relative paths and
+    # a warm-up of one second (1/60 min: more digits than %g keeps)
+    cfg = road / "late.sumocfg"
+    cfg.write_text("""<configuration>
+  <input><net-file value="road.net.xml"/><route-files value="road.rou.xml"/></input>
+  <time><begin value="57600"/></time>
+</configuration>""")
+    rou = road / "late.rou.xml"  # the same vehicles, 16 hours later
+    rou.write_text(re.sub(r'depart="(\d+)"', lambda m: f'depart="{57600 + int(m.group(1))}"', ROUTES))
+    cfg.write_text(cfg.read_text().replace("road.rou.xml", "late.rou.xml"))
+    out = tmp_path / "late.npz"
+    warm = repr(1 / 60)
+    res = subprocess.run(dorl_command("traffic", "build", "--source", "late.sumocfg", "--size", "1000,200",
+                                      "--warmup", warm, "--periods", "1", "--max-minutes", "2", "--no-progress",
+                                      "--out", str(out)), cwd=road, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    prov = load_testbed(out).provenance
+    # THEN the clock is the scenario's begin (plus the warm-up), not 08:00
+    assert prov["scenario_clock_at_begin"] == "16:00" and prov["start_clock"] == "16:00"
+    # AND the recorded command rebuilds the same testbed from any folder
+    cmd = prov["command"]
+    assert f"--warmup={warm}" in cmd and f"--source={cfg.resolve()}" in cmd and "--clock" not in cmd
+    again = tmp_path / "again.npz"
+    argv = shlex.split(cmd)[3:] + ["--no-progress", "--out", str(again)]
+    res = subprocess.run(dorl_command("traffic", "build", *argv), cwd=tmp_path, capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert load_testbed(again).values.tolist() == load_testbed(out).values.tolist()
+
+
+def test_cli_info_says_where_the_shipped_file_is():
+    res = dorl("traffic", "info", "dense")
+    first = res.stdout.splitlines()[0]
+    assert first.startswith("testbed        dense (") and first.endswith("dense.npz)")
+    assert json.loads(dorl("traffic", "info", "dense", "--json").stdout)["path"].endswith("dense.npz")
+
+
+def test_cli_progress_bar_reaches_the_end(road, tmp_path):
+    import os
+
+    # rich draws the bar only on a terminal; FORCE_COLOR makes it draw into the captured stderr
+    env = {**os.environ, "FORCE_COLOR": "1", "COLUMNS": "120"}
+    res = subprocess.run(dorl_command("traffic", "build", "--net", str(road / "road.net.xml"), "--routes",
+                                      str(road / "road.rou.xml"), "--size", "1000,200", "--periods", "1",
+                                      "--warmup", "0", "--max-minutes", "2", "--out", str(tmp_path / "p.npz")),
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    shown = re.findall(r"(\d+)/(\d+) sim", re.sub(r"\x1b\[[0-9;?]*[a-zA-Z]", "", res.stderr))
+    assert shown and shown[-1] == ("2", "2"), shown

@@ -7,6 +7,7 @@ import subprocess
 import threading
 
 import pytest
+from cli_helpers import dorl
 
 from dorl_runtime.agent.zconf import Credentials, ZenohOptions, build_config, open_session
 from dorl_runtime.swarm.children import Children, dorl_command
@@ -120,3 +121,43 @@ def test_tls_with_credentials(tmp_path):
 
         with pytest.raises(zenoh.ZError):  # right CA, wrong password
             open_session(ZenohOptions(**client, tls=TlsFiles(ca), credentials=Credentials("dorl", "x"))).close()
+
+
+# --- a router without credentials is loopback-only unless asked ---------------------------------
+
+
+def _no_credentials_env() -> dict:
+    import os
+
+    return {k: v for k, v in os.environ.items() if k not in ("DORL_ZENOH_USER", "DORL_ZENOH_PASSWORD")}
+
+
+def test_open_router_off_loopback_is_refused(monkeypatch):
+    monkeypatch.delenv("DORL_ZENOH_USER", raising=False)
+    monkeypatch.delenv("DORL_ZENOH_PASSWORD", raising=False)
+    port = free_port()
+    res = dorl("router", "--listen", f"tcp/0.0.0.0:{port}", check=False, timeout=30)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert f"--listen tcp/0.0.0.0:{port}: a router without credentials" in res.stderr
+    assert "--allow-open" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("args, listen", [
+    ([], "tcp/127.0.0.1:7447"),  # the default without credentials
+    (["--listen", "tcp/0.0.0.0:{port}", "--allow-open"], "tcp/0.0.0.0:{port}"),  # asked for explicitly
+])
+def test_open_router_listens_where_allowed(args, listen):
+    import socket
+
+    port = free_port()
+    if not args:  # the default port: skip when something on this machine already holds it
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", 7447))
+            except OSError:
+                pytest.skip("port 7447 is taken on this machine")
+    with Children() as kids:
+        r = kids.spawn("router", dorl_command("router", *[a.format(port=port) for a in args]),
+                       env=_no_credentials_env(), stdout=subprocess.PIPE)
+        line = r.proc.stdout.readline().decode()  # the ready line (bounded by the module timeout)
+        assert line.startswith("dorl-router ready") and line.strip().endswith(f"listen={listen.format(port=port)}"), line

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import signal
 import tempfile
 import threading
@@ -22,7 +23,13 @@ def _add_options(p: argparse.ArgumentParser) -> None:
 
     p.add_argument(
         "--listen", action="append", default=[], metavar="ENDPOINT",
-        help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default tcp/0.0.0.0:7447).",
+        help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default tcp/0.0.0.0:7447 with "
+        "credentials, tcp/127.0.0.1:7447 without).",
+    )
+    p.add_argument(
+        "--allow-open", action="store_true",
+        help="Without credentials, accept anyone on a --listen address other than loopback "
+        "(refused otherwise: an open router is loopback-only unless asked).",
     )
     p.add_argument(
         "--connect", action="append", default=[], metavar="ENDPOINT",
@@ -33,6 +40,20 @@ def _add_options(p: argparse.ArgumentParser) -> None:
         help="Dictionary of accepted `user:password` lines; by default the --user/--password pair.",
     )
     add_zenoh_options(p)
+
+
+def _loopback(endpoint: str) -> bool:
+    """Whether an endpoint (tcp/HOST:PORT, ...) is reachable from this machine only."""
+    proto, _, rest = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    host = rest.split("#", 1)[0].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve to anything
+        return False
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,9 +76,16 @@ def run(args: argparse.Namespace) -> int:
     if dictionary is None and creds is not None:
         tmp = tempfile.TemporaryDirectory(prefix="dorl-router-")
         dictionary = str(creds.write_dictionary(Path(tmp.name) / "users.txt"))
+    listen = args.listen or (["tcp/0.0.0.0:7447"] if creds is not None else ["tcp/127.0.0.1:7447"])
+    if creds is None and not args.allow_open:
+        exposed = [ep for ep in listen if not _loopback(ep)]
+        if exposed:
+            raise UserError(f"--listen {exposed[0]}: a router without credentials (--user/--password or "
+                            "DORL_ZENOH_USER/DORL_ZENOH_PASSWORD) would accept anyone there; give credentials, "
+                            "listen on 127.0.0.1, or pass --allow-open")
     try:
         opts = ZenohOptions(
-            mode="router", listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
+            mode="router", listen=tuple(listen),
             connect=tuple(args.connect), lease_ms=args.lease_ms, credentials=creds,
             dictionary_file=dictionary, tls=tls,
         )
@@ -75,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
             # One line on stdout says the router is up: orchestrators wait for it.
             print(f"dorl-router ready zid={session.zid()} listen={','.join(opts.listen)}", flush=True)
             log.info("router up", zid=str(session.zid()), listen=opts.listen, auth=creds is not None)
+            if creds is None and args.allow_open:
+                log.warning("open router: no credentials, anyone who reaches it can join", listen=opts.listen)
             stop.wait()
     except zenoh.ZError as err:  # port taken, bad endpoint, bad TLS files
         raise UserError(f"router could not start: {err}") from None

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import signal
 import sys
 from pathlib import Path
@@ -44,8 +46,10 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     up.add_argument("--lease-ms", type=int, default=1000, help="Zenoh lease on every link (default 1000).")
     up.add_argument("--epos-timeout", type=float, default=1.0,
                     help="Seconds an EPOS wait lasts before a resend (default 1).")
+    up.add_argument("--ready-timeout", type=float, default=60.0,
+                    help="Bound on waiting for the router and the agents to form the tree, seconds (default 60).")
     up.add_argument("--run-timeout", type=float, default=120.0, help="Bound on one run, seconds.")
-    up.add_argument("--log-dir", metavar="DIR", help="Keep the router's and agents' logs here.")
+    up.add_argument("--log-dir", metavar="DIR", help="Keep the router's and agents' logs here (an existing folder).")
     up.add_argument("--json", action="store_true", help="Print one JSON object with every run's report.")
     add_epos_options(up.add_argument_group(EPOS_GROUP))
     up.set_defaults(func=run_up)
@@ -80,6 +84,65 @@ def _agents_of(dataset: str, n: int | None) -> list[int]:
     return ids
 
 
+# what msgpack carries in the run command: a seed outside it cannot reach the agents
+_SEED_MIN, _SEED_MAX = -(2**63), 2**64 - 1
+
+
+def _check_numbers(args: argparse.Namespace) -> None:
+    """The numeric options both actions share, refused as one line before anything starts."""
+    if args.runs < 1:
+        raise UserError(f"--runs {args.runs}: must be >= 1")
+    for name in ("ready_timeout", "run_timeout", "epos_timeout"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value > 0):
+            raise UserError(f"--{name.replace('_', '-')} {value}: must be a positive number of seconds")
+    if args.lease_ms < 100:
+        raise UserError(f"--lease-ms {args.lease_ms}: must be >= 100 (a Zenoh lease in milliseconds)")
+    if args.plans is not None and args.plans < 1:
+        raise UserError(f"--plans {args.plans}: must be >= 1")
+    if not _SEED_MIN <= args.seed <= _SEED_MAX:
+        raise UserError(f"--seed {args.seed}: must be in [-2^63, 2^64 - 1] (it travels as a 64-bit integer)")
+
+
+def _check_dataset(args: argparse.Namespace, dataset: str) -> None:
+    """Read the whole dataset as `dorl epos run` does (every plans file, the target) before any
+    process starts: a bad file is refused with its name and line, not by agents that never form."""
+    # the dataset reader and the cost names load numpy (~0.15 s): paid by `swarm up`, not by --help
+    from dorl_runtime.epos.costs import needs_goal
+    from dorl_runtime.epos.dataset import DatasetError, find_target, read_dataset, read_target
+
+    try:
+        if args.target is not None and not Path(args.target).is_file():
+            raise DatasetError(f"--target {args.target}: no such file")
+        need = needs_goal(args.global_cost)
+        read_dataset(dataset, max_plans=args.plans, target=args.target, need_target=need)
+        if not need and args.target is None:
+            # the agents read the folder's target whether or not the cost needs one
+            found = find_target(Path(dataset))
+            if found is not None:
+                read_target(found)
+    except DatasetError as err:
+        raise UserError(str(err)) from None
+    except OSError as err:
+        raise UserError(f"--dataset {dataset}: {err.filename or ''}: {err.strerror}") from None
+
+
+def _check_log_dir(log_dir: str | None) -> None:
+    if log_dir is None:
+        return
+    if not Path(log_dir).is_dir():
+        raise UserError(f"--log-dir {log_dir}: no such folder (create it first)")
+    if not os.access(log_dir, os.W_OK | os.X_OK):
+        raise UserError(f"--log-dir {log_dir}: not writable")
+
+
+def _check_plan_runs(path: str, plan, runs: int) -> None:
+    for f in plan.faults:
+        if f.run >= runs:
+            raise UserError(f"{path}: fault #{f.index + 1} ({f.action}) is for run {f.run}, but "
+                            f"--runs {runs} makes runs 0..{runs - 1} (it would never be applied)")
+
+
 def run_remote(args: argparse.Namespace) -> int:
     # the orchestrator (asyncio, Zenoh session, agent runtime): ~100 ms of import every `dorl` would pay
     import asyncio
@@ -90,8 +153,9 @@ def run_remote(args: argparse.Namespace) -> int:
     from dorl_runtime.swarm.report import render_text
     from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 
-    if args.agents < 1 or args.runs < 1:
-        raise UserError("--agents and --runs must be >= 1")
+    if args.agents < 1:
+        raise UserError(f"--agents {args.agents}: must be >= 1")
+    _check_numbers(args)
     try:
         check_name("swarm name", args.swarm)
     except ValueError as err:
@@ -130,8 +194,8 @@ def run_up(args: argparse.Namespace) -> int:
     from dorl_runtime.swarm.scenario_dataset import dataset_from_scenario
     from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 
-    if args.runs < 1:
-        raise UserError(f"--runs {args.runs}: must be >= 1")
+    _check_numbers(args)
+    _check_log_dir(args.log_dir)
     dataset = dataset_from_scenario(args.scenario) if args.scenario else args.dataset
     agents = _agents_of(dataset, args.agents)
     for name in ("alpha", "beta"):
@@ -140,15 +204,20 @@ def run_up(args: argparse.Namespace) -> int:
         if isinstance(value, tuple) and len(value) != n_files:
             raise UserError(f"--{name}: {len(value)} values, but the dataset has {n_files} agents (one each)")
     epos = epos_config_from_args(args, timeout=args.epos_timeout)
+    _check_dataset(args, dataset)
     try:
         plan = load_plan(args.faults, agents) if args.faults else None
     except FaultPlanError as err:
         raise UserError(str(err)) from None
+    except UnicodeDecodeError as err:
+        raise UserError(f"{args.faults}: not UTF-8 text (byte 0x{err.object[err.start]:02x} at offset {err.start})") from None
+    if plan is not None:
+        _check_plan_runs(args.faults, plan, args.runs)
     spec = SwarmSpec(
         dataset=dataset, agents=agents, epos=epos, max_plans=args.plans, faults=plan, target=args.target,
         netns=args.netns, mode="all-to-all" if args.all_to_all else "tree", lease_ms=args.lease_ms,
-        epos_timeout_s=args.epos_timeout, run_timeout_s=args.run_timeout, log_dir=args.log_dir,
-        warm_repair=not args.cold_repair,
+        epos_timeout_s=args.epos_timeout, ready_timeout_s=args.ready_timeout, run_timeout_s=args.run_timeout,
+        log_dir=args.log_dir, warm_repair=not args.cold_repair,
     )
     _stop_on_signals()
     try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shlex
 from pathlib import Path
 
@@ -41,8 +42,9 @@ def _add_options(p: argparse.ArgumentParser) -> None:
                    help="Simulate at most this many counted minutes of a user's scenario; the rest is tiled.")
     b.add_argument("--seed", type=int, default=None, help="Seed (grid default 1; a scenario keeps its own if unset).")
     b.add_argument("--start-hour", type=int, default=0, help="Grid: clock hour at which period 0 starts (default 0).")
-    b.add_argument("--clock", default="08:00",
-                   help="User scenario: time of day at the simulation's begin, for tiling (default 08:00).")
+    b.add_argument("--clock", default=None,
+                   help="User scenario: time of day at the simulation's begin, for tiling (default: the "
+                   ".sumocfg's <begin>, else 08:00).")
     b.add_argument("--step-length", type=float, default=1.0, help="SUMO step in seconds, at most 1 (default 1).")
     b.add_argument("--out", help="Output .npz (default VARIANT.npz or SCENARIO.npz in the current folder).")
     b.add_argument("--keep-dir", help="Grid: keep the generated network, trips and routes in this folder.")
@@ -55,30 +57,66 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     info.set_defaults(func=run_info)
 
 
-def _floats(text: str, n: tuple[int, ...], flag: str) -> tuple[float, ...]:
+def _floats(text: str, n: tuple[int, ...], flag: str, positive: bool = False) -> tuple[float, ...]:
     try:
         vals = tuple(float(v) for v in text.replace("x", ",").split(","))
     except ValueError:
         raise UserError(f"{flag} {text!r}: expected numbers separated by commas") from None
     if len(vals) not in n:
         raise UserError(f"{flag} {text!r}: expected {' or '.join(map(str, n))} numbers")
+    if not all(math.isfinite(v) and (v > 0 or not positive) for v in vals):
+        raise UserError(f"{flag} {text!r}: expected {'positive ' if positive else ''}finite numbers")
     return vals
+
+
+def _check_build_args(args: argparse.Namespace) -> None:
+    """The numbers of a build, refused as one line before a city is generated or SUMO starts."""
+    if args.cell is not None and not (math.isfinite(args.cell) and args.cell > 0):
+        raise UserError(f"--cell {args.cell}: must be a positive number of metres")
+    if args.warmup is not None and not (math.isfinite(args.warmup) and args.warmup >= 0):
+        raise UserError(f"--warmup {args.warmup}: must be a number of minutes >= 0")
+    if not (math.isfinite(args.step_length) and 0 < args.step_length <= 1):
+        raise UserError(f"--step-length {args.step_length}: must be in (0, 1] seconds")
+    if abs(60 / args.step_length - round(60 / args.step_length)) > 1e-9:
+        raise UserError(f"--step-length {args.step_length}: 60 s must be a whole number of steps (e.g. 1, 0.5, 0.25, 0.1)")
+    warmup = args.warmup if args.warmup is not None else 15.0 if (args.source or "grid") == "grid" and not args.net else 10.0
+    if abs(warmup * 60 / args.step_length - round(warmup * 60 / args.step_length)) > 1e-9:
+        raise UserError(f"--warmup {warmup:g}: must be a whole number of {args.step_length:g} s steps")
+    if args.periods < 1:
+        raise UserError(f"--periods {args.periods}: must be >= 1")
+    if args.max_minutes is not None and args.max_minutes < 1:
+        raise UserError(f"--max-minutes {args.max_minutes}: must be >= 1")
+    if args.size is not None:
+        _floats(args.size, (1, 2), "--size", positive=True)
+    if args.origin is not None:
+        _floats(args.origin, (2,), "--origin")
 
 
 def _files(text: str | None) -> list[str]:
     return [p for p in (text or "").split(",") if p]
 
 
+def _absolute(files: str | None) -> str | None:
+    """Comma-separated paths made absolute: the recorded command rebuilds from any folder."""
+    return None if files is None else ",".join(str(Path(p).resolve()) for p in _files(files))
+
+
+def _num(value: float | None) -> str | None:
+    """A float as typed again without losing digits (repr: 12.345678 stays 12.345678)."""
+    return None if value is None else repr(float(value))
+
+
 def _scenario_command(args: argparse.Namespace) -> str:
     """The build command as it would be typed again (for the provenance), from the parsed flags."""
     cmd = ["dorl", "traffic", "build"]
-    for flag, value in (("--source", args.source), ("--net", args.net), ("--routes", args.routes),
-                        ("--additional", args.additional), ("--origin", args.origin), ("--size", args.size),
-                        ("--cell", None if args.cell is None else f"{args.cell:g}"), ("--warmup", None if args.warmup is None else f"{args.warmup:g}"),
+    for flag, value in (("--source", _absolute(args.source)), ("--net", _absolute(args.net)),
+                        ("--routes", _absolute(args.routes)), ("--additional", _absolute(args.additional)),
+                        ("--origin", args.origin), ("--size", args.size),
+                        ("--cell", _num(args.cell)), ("--warmup", _num(args.warmup)),
                         ("--periods", str(args.periods)),
                         ("--max-minutes", None if args.max_minutes is None else str(args.max_minutes)),
                         ("--seed", None if args.seed is None else str(args.seed)), ("--clock", args.clock),
-                        ("--step-length", f"{args.step_length:g}")):
+                        ("--step-length", _num(args.step_length))):
         if value is not None:
             cmd.append(f"{flag}={value}")
     return shlex.join(cmd)
@@ -91,6 +129,7 @@ def run_build(args: argparse.Namespace) -> int:
     from dorl_runtime.logs import get_logger
 
     log = get_logger("dorl.traffic")
+    _check_build_args(args)
     source = args.source or ("grid" if args.net is None else None)
     try:
         if source == "grid":
@@ -134,19 +173,20 @@ def run_build(args: argparse.Namespace) -> int:
 
 def run_info(args: argparse.Namespace) -> int:
     # the testbed files load numpy (~0.15 s): paid by `traffic info`, not by --help
-    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed, testbed_info
+    from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed, resolve_testbed_path, testbed_info
 
     try:
         tb = load_testbed(args.testbed)
     except TestbedError as err:
         raise UserError(str(err)) from None
     info = testbed_info(tb)
+    path = resolve_testbed_path(args.testbed).resolve()
     if args.json:
-        print(json.dumps(info))
+        print(json.dumps({**info, "path": str(path)}))
         return 0
     prov = tb.provenance
     w = prov.get("window", {})
-    print(f"testbed        {args.testbed}")
+    print(f"testbed        {args.testbed}" + ("" if Path(args.testbed).resolve() == path else f" ({path})"))
     print(f"shape          {info['shape'][0]} periods × {info['shape'][1]} cells ({tb.rows}×{tb.cols}, "
           f"{tb.cell_m:g} m) × {info['shape'][2]} slots = {info['hours']:g} h from {prov.get('start_clock', '?')}")
     print(f"source         {prov.get('source')}" + (f" ({prov['variant']})" if prov.get("variant") else ""))

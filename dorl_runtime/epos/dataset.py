@@ -127,6 +127,28 @@ def _is_number(text: str) -> bool:
 
 def read_plans(path: Path, max_plans: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(values (L, dim), costs (L,)) of one plans file."""
+    try:
+        return _read_plans(path, max_plans)
+    except UnicodeDecodeError as err:
+        raise DatasetError(_not_text(path, err)) from None
+
+
+def _not_text(path: Path, err: UnicodeDecodeError) -> str:
+    """`FILE:LINE: not UTF-8 text`: the line of the first byte that is not UTF-8 (the file is
+    read again, as bytes, only on this error path)."""
+    where, byte = str(path), err.object[err.start]
+    try:
+        data = path.read_bytes()
+        data.decode("utf-8")
+    except UnicodeDecodeError as first:
+        line = data.count(b"\n", 0, first.start) + 1
+        where, byte = f"{path}:{line}", data[first.start]
+    except OSError:
+        pass
+    return f"{where}: not UTF-8 text (byte 0x{byte:02x})"
+
+
+def _read_plans(path: Path, max_plans: int | None) -> tuple[np.ndarray, np.ndarray]:
     rows: list[np.ndarray] = []
     costs: list[float] = []
     with open(path, encoding="utf-8-sig") as fh:  # tolerate a byte-order mark
@@ -157,7 +179,11 @@ def read_plans(path: Path, max_plans: int | None = None) -> tuple[np.ndarray, np
 
 
 def read_target(path: Path) -> np.ndarray:
-    lines = [(n, l.strip()) for n, l in enumerate(path.read_text(encoding="utf-8-sig").splitlines(), 1) if l.strip()]
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise DatasetError(_not_text(path, err)) from None
+    lines = [(n, l.strip()) for n, l in enumerate(text.splitlines(), 1) if l.strip()]
     if not lines:
         raise DatasetError(f"{path}: the target file is empty")
     if len(lines) > 1:

@@ -41,6 +41,7 @@ class SwarmObserver:
         self.keys = keys
         self.session = None
         self.views: dict[int, tuple[int, str]] = {}  # agent → (members, digest) as last reported
+        self.view_seen: dict[int, float] = {}  # agent → when (monotonic) its last view arrived
         self.sparse: dict[int, bool] = {}  # agent → whether its plans are sparse (cost model)
         self._samples: asyncio.Queue = asyncio.Queue()
         self._listeners: list[asyncio.Queue] = []
@@ -87,23 +88,33 @@ class SwarmObserver:
                 continue
             if body["ev"] == "view" and isinstance(body.get("digest"), str):
                 self.views[body["agent"]] = (body.get("members", 0), body["digest"])
+                self.view_seen[body["agent"]] = time.monotonic()
                 if isinstance(body.get("sparse"), bool):
                     self.sparse[body["agent"]] = body["sparse"]
             for q in self._listeners:
                 q.put_nowait(body)
 
-    async def wait_formed(self, agents: list[int], timeout: float, exited: Callable[[], list[str]]) -> None:
-        """Until every listed agent reports the same view: exactly these agents."""
+    async def wait_formed(self, agents: list[int], timeout: float, exited: Callable[[], list[str]],
+                          fresh: bool = False) -> None:
+        """Until every listed agent reports the same view: exactly these agents. `fresh`: only
+        views reported after this call began count (each agent is asked for its view now)."""
         want = digest(agents)
+        since = time.monotonic() if fresh else float("-inf")
+
+        def formed(a: int) -> bool:
+            return self.views.get(a, (0, ""))[1] == want and self.view_seen.get(a, since) >= since
+
         deadline = time.monotonic() + timeout
         q = self.listen()
         try:
+            if fresh:
+                self.ctl({"cmd": "status"})
             while True:
-                if all(self.views.get(a, (0, ""))[1] == want for a in agents):
+                if all(formed(a) for a in agents):
                     return
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    behind = [a for a in agents if self.views.get(a, (0, ""))[1] != want]
+                    behind = [a for a in agents if not formed(a)]
                     raise SwarmError(f"swarm did not form within {timeout:.0f}s: agents {behind[:10]} "
                                      f"have another view; exited: {exited()[:10]}")
                 if not any(a in self.views for a in agents):

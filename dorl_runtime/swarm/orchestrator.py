@@ -13,11 +13,18 @@ Every wait has a bound (`ready_timeout_s`, `run_timeout_s`); a run that does not
 is reported as incomplete, never waited on forever. The parts: `processes` (router, agents,
 namespaces), `observer` (the orchestrator's session), `collector` (one run's reports),
 `fault_injector` (one run's faults).
+
+Nothing that blocks runs on the loop (the loop also serves the delay relays): the fault-free
+reference cost runs in a worker process while the run goes on, the wire-byte counters are read
+on worker threads.
 """
 
 from __future__ import annotations
 
+import asyncio
+import pickle
 import secrets
+import sys
 from dataclasses import replace
 
 from dorl_runtime.agent.commands import RunCommand
@@ -26,6 +33,7 @@ from dorl_runtime.agent.zconf import Credentials
 from dorl_runtime.epos.costs import needs_goal
 from dorl_runtime.epos.dataset import read_dataset
 from dorl_runtime.epos.engine import run_cores
+from dorl_runtime.epos.problem import EposConfig, EposProblem
 from dorl_runtime.swarm.children import Children
 from dorl_runtime.swarm.collector import RunCollector
 from dorl_runtime.swarm.fault_injector import FaultInjector
@@ -33,7 +41,7 @@ from dorl_runtime.swarm.netns import Topology
 from dorl_runtime.swarm.observer import SwarmObserver
 from dorl_runtime.swarm.processes import SwarmProcesses
 from dorl_runtime.swarm.report import FaultRecord, RunReport
-from dorl_runtime.swarm.spec import SwarmSpec
+from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 
 
 class Swarm:
@@ -47,8 +55,7 @@ class Swarm:
         self.processes = SwarmProcesses(spec, self.creds)
         self.observer = SwarmObserver(self.keys)
         self.run_counter = 0
-        self._reference_cost: float | None = None
-        self._reference_done = False
+        self._references: dict[str, asyncio.Task] = {}  # (agents, configuration) → fault-free cost
 
     # what tests and benchmarks look at
     @property
@@ -98,12 +105,16 @@ class Swarm:
                 pass
         # Stop the children first: the session's close would otherwise wait on their links.
         self.processes.stop_children()
+        for task in self._references.values():
+            task.cancel()  # kills its worker process
+        await asyncio.gather(*self._references.values(), return_exceptions=True)
         await self.observer.close()
         await self.processes.close()
 
-    async def wait_formed(self, agents: list[int], timeout: float) -> None:
-        """Until every listed agent reports the same view: exactly these agents."""
-        await self.observer.wait_formed(agents, timeout, self.processes.exited)
+    async def wait_formed(self, agents: list[int], timeout: float, fresh: bool = False) -> None:
+        """Until every listed agent reports the same view: exactly these agents (`fresh`: in a
+        report sent after this call began, not one remembered from before)."""
+        await self.observer.wait_formed(agents, timeout, self.processes.exited, fresh=fresh)
 
     def alive_agents(self) -> list[int]:
         return self.processes.alive_agents() if self.spec.local else list(self.spec.agents)
@@ -116,20 +127,46 @@ class Swarm:
         run = self.run_counter if run is None else run
         self.run_counter = run + 1
         members = self.alive_agents()
-        # A restarted or unfrozen agent must be back in every view before the run starts.
-        await self.wait_formed(members, spec.ready_timeout_s)
+        # A restarted or unfrozen agent must be back in every view before the run starts, and
+        # the view must be fresh: one remembered from before may hide a link that has lapsed.
+        await self.wait_formed(members, spec.ready_timeout_s, fresh=True)
         report = RunReport(run)
+        report.missing_at_start = self._missing(members)
         report.faults = [FaultRecord(f, []) for f in (spec.faults.for_run(run) if spec.faults else [])]
+        reference = self._fault_free(members) if report.faults and spec.dataset else None
         faults = FaultInjector(self.processes, report.faults, members)
         meter = self.processes.wire_meter() if spec.local else None
         collector = RunCollector(self.observer, self._run_command(run, members), members, faults, meter,
                                  spec.run_timeout_s)
+        if spec.local:
+            collector.alive = self.processes.alive_agents
         await collector.collect(report)
-        if report.faults and spec.dataset:
-            report.fault_free_global_cost = self._fault_free_cost()
+        for a, n in collector.start_views.items():
+            if n != len(members):
+                report.missing_at_start.setdefault(a, f"started with a view of {n} of {len(members)} members")
+        if reference is not None:
+            report.fault_free_agents = sorted(members)
+            report.fault_free_global_cost = await reference
+            if report.completed and report.survivors and sorted(report.survivors) != sorted(members):
+                report.fault_free_survivors_global_cost = await self._fault_free(report.survivors)
         if meter is not None:
-            report.wire_bytes = meter.wire_bytes()
+            report.wire_bytes = await asyncio.to_thread(meter.wire_bytes)
         return report
+
+    def _missing(self, members: list[int]) -> dict[int, str]:
+        """The swarm's agents that do not start this run, and why."""
+        out = {}
+        for a in self.spec.agents:
+            if a in members:
+                continue
+            child = self.processes.agent(a) if self.spec.local else None
+            if child is None:
+                out[a] = "not started"
+            elif child.frozen:
+                out[a] = "frozen"
+            else:
+                out[a] = f"process exited ({child.proc.poll()})"
+        return out
 
     def _run_command(self, run: int, members: list[int]) -> RunCommand:
         spec = self.spec
@@ -140,15 +177,55 @@ class Swarm:
             all_sparse=all(kinds) if len(kinds) == len(members) else None,
         )
 
-    def _fault_free_cost(self) -> float | None:
-        """The final global cost of the same run without faults (in-process cores, same seed)."""
-        if not self._reference_done:
-            problem = read_dataset(self.spec.dataset, max_plans=self.spec.max_plans, target=self.spec.target,
-                                   need_target=needs_goal(self.spec.epos.global_cost)).problem()
-            ref = run_cores(problem, replace(self.spec.epos, timeout=None))
-            self._reference_cost = ref.global_cost[-1] if ref.global_cost else None
-            self._reference_done = True
-        return self._reference_cost
+    def _fault_free(self, agents: list[int]) -> asyncio.Task:
+        """The final global cost of the same run over `agents` without faults (in-process cores,
+        same seed), computed in a worker process — seconds of CPU that must not stall the loop
+        (a thread would, through the GIL). Started as the run starts; awaited after it."""
+        spec = self.spec
+        args = (str(spec.dataset), spec.max_plans, None if spec.target is None else str(spec.target),
+                replace(spec.epos, timeout=None), tuple(sorted(agents)))
+        key = repr(args)  # the same agents under another configuration is another reference
+        task = self._references.get(key)
+        if task is None:
+            task = asyncio.get_running_loop().create_task(_in_worker(args))
+            self._references[key] = task
+        return task
+
+
+async def _in_worker(args: tuple) -> float | None:
+    """`fault_free_cost(*args)` in a fresh interpreter (not fork: this process runs Zenoh's
+    threads; not multiprocessing's spawn: that re-runs the caller's unguarded `__main__`)."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", "from dorl_runtime.swarm.orchestrator import fault_free_main; fault_free_main()",
+        stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    try:
+        out, err = await proc.communicate(pickle.dumps(args))
+    except asyncio.CancelledError:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+        raise
+    if proc.returncode != 0:
+        raise SwarmError(f"fault-free reference failed (exit {proc.returncode}): {err.decode()[-500:]}")
+    return pickle.loads(out)
+
+
+def fault_free_main() -> None:
+    """The worker process: arguments pickled on stdin, the cost pickled on stdout."""
+    args = pickle.loads(sys.stdin.buffer.read())
+    sys.stdout.buffer.write(pickle.dumps(fault_free_cost(*args)))
+
+
+def fault_free_cost(dataset: str, max_plans: int | None, target: str | None, config: EposConfig,
+                    agents: tuple[int, ...]) -> float | None:
+    """The final global cost of EPOS over these agents of the dataset, no faults (worker process)."""
+    data = read_dataset(dataset, max_plans=max_plans, target=target, need_target=needs_goal(config.global_cost))
+    full = data.problem()
+    keep = [i for i, a in enumerate(full.ids) if a in set(agents)]
+    problem = EposProblem(plans=tuple(full.plans[i] for i in keep), goal=full.goal,
+                          ids=tuple(full.ids[i] for i in keep))
+    ref = run_cores(problem, config)
+    return ref.global_cost[-1] if ref.global_cost else None
 
 
 async def swarm_up(spec: SwarmSpec, runs: int) -> list[RunReport]:

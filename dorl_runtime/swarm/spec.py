@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import secrets
 from dataclasses import dataclass, field
 
@@ -35,6 +36,19 @@ class SwarmSpec:
     connect: str | None = None
     credentials: Credentials | None = None
     warm_repair: bool = True  # survivors keep their selections across a repair (else re-select)
+
+    def __post_init__(self) -> None:
+        # the CLI refuses these first, naming the option; here for whoever builds a spec in Python
+        if self.mode not in ("tree", "all-to-all"):
+            raise ValueError(f"mode {self.mode!r}: choose tree or all-to-all")
+        if self.lease_ms < 100:
+            raise ValueError(f"lease_ms={self.lease_ms} is too short (>= 100 ms)")
+        for name in ("ready_timeout_s", "run_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}={value} must be a positive number of seconds")
+        if self.max_plans is not None and self.max_plans < 1:
+            raise ValueError(f"max_plans={self.max_plans} must be >= 1")
 
     @property
     def local(self) -> bool:

@@ -14,7 +14,7 @@ import numpy as np
 
 from dorl_runtime import __version__
 from dorl_runtime.env.traffic import gridcity, scenario
-from dorl_runtime.env.traffic.counting import CountResult, count_vehicles
+from dorl_runtime.env.traffic.counting import CountResult, check_timing, count_vehicles
 from dorl_runtime.env.traffic.daily import parse_clock, tile_minutes
 from dorl_runtime.env.traffic.testbed import SLOTS, Testbed, TestbedError
 from dorl_runtime.env.traffic.tools import sumo_version
@@ -22,6 +22,8 @@ from dorl_runtime.env.traffic.window import window_in_net
 from dorl_runtime.logs import get_logger
 
 log = get_logger("dorl.traffic")
+
+DEFAULT_CLOCK_S = 8 * 3600  # a user scenario's clock at its begin when neither --clock nor the scenario says
 
 COUNTING_RULE = ("V[t,n,s] = distinct vehicles whose SUMO position (front bumper) lies in cell n after any "
                  "simulation step of traffic minute 30t+s after the warm-up; row 0 = north")
@@ -60,6 +62,7 @@ def build_grid(variant: str = "dense", *, periods: int = 100, seed: int = 1, sta
         raise TestbedError(f"periods must be ≥ 1, got {periods}")
     if not 0 <= start_hour < 24:
         raise TestbedError(f"start hour must be 0..23, got {start_hour}")
+    check_timing(step_length, warmup_min)  # before the city is generated or SUMO starts
     wall0 = time.perf_counter()
     var = gridcity.VARIANTS[variant]
     minutes = periods * SLOTS
@@ -116,22 +119,24 @@ def build_scenario(source: str | None = None, *, net: str | None = None, routes:
                    additional: list[str] | None = None, origin: tuple[float, float] | None = None,
                    size: tuple[float, float] = (1600.0, 1600.0), cell: float = 200.0, warmup_min: float = 10.0,
                    periods: int = 100, max_minutes: int | None = None, seed: int | None = None,
-                   clock: str = "08:00", step_length: float = 1.0, progress: bool = True,
+                   clock: str | None = None, step_length: float = 1.0, progress: bool = True,
                    command: str | None = None) -> Testbed:
     """A user's scenario: a .sumocfg (`source`) or `net` + `routes` [+ `additional`].
 
     The scenario runs until it has given periods·30 counted minutes, until `max_minutes`, or
     until it runs out of vehicles. A shorter run is repeated over the horizon with the daily
-    profile (daily.tile_minutes); `clock` is the time of day at the simulation's begin.
+    profile (daily.tile_minutes); `clock` is the time of day at the simulation's begin: by
+    default the begin a .sumocfg states (its <time><begin>), else 08:00.
     """
     if periods < 1:
         raise TestbedError(f"periods must be ≥ 1, got {periods}")
     if max_minutes is not None and max_minutes < 1:
         raise TestbedError(f"max minutes must be ≥ 1, got {max_minutes}")
     try:
-        clock0 = parse_clock(clock) + warmup_min * 60.0  # clock time of the first counted minute
+        clock_s = None if clock is None else parse_clock(clock)
     except ValueError as err:
         raise TestbedError(str(err)) from None
+    check_timing(step_length, warmup_min)  # before SUMO starts
     wall0 = time.perf_counter()
     needed = periods * SLOTS
     to_simulate = needed if max_minutes is None else min(needed, max_minutes)
@@ -145,6 +150,10 @@ def build_scenario(source: str | None = None, *, net: str | None = None, routes:
             scen = scenario.from_files(net, list(routes or []), list(additional or []), work)
         else:
             raise TestbedError("no scenario: give --source FILE.sumocfg, or --net and --routes")
+        if clock_s is None:
+            clock_s = scen.begin % 86400 if scen.begin_given else DEFAULT_CLOCK_S
+            clock = _clock_text(clock_s)
+        clock0 = clock_s + warmup_min * 60.0  # clock time of the first counted minute
         window = window_in_net(scen.net_file, size, cell, origin)
         scenario.preflight(scen)
         log.info("simulating scenario", scenario=scen.label, window=window.as_dict(), sim_minutes=to_simulate,

@@ -88,10 +88,17 @@ def _progress(enabled: bool):
     return None
 
 
+def check_timing(step_length: float, warmup_min: float) -> None:
+    """Refuse a step length or warm-up that is not whole steps, before anything is built or run."""
+    _step_counts(step_length, warmup_min * 60.0, 1)
+
+
 def _step_counts(step_length: float, warmup_s: float, minutes: int) -> tuple[int, int]:
     """(steps per counted minute, warm-up steps), refusing timings that are not whole steps."""
-    if not 0 < step_length <= 1.0:
+    if not 0 < step_length <= 1.0:  # also refuses nan
         raise TestbedError(f"step length {step_length} s: must be in (0, 1] (SPEC §2)")
+    if not math.isfinite(warmup_s):
+        raise TestbedError(f"warm-up {warmup_s / 60.0} min: must be a finite number")
     steps_per_min = 60.0 / step_length
     if abs(steps_per_min - round(steps_per_min)) > 1e-9:
         raise TestbedError(f"step length {step_length} s: 60 s must be a whole number of steps")
@@ -215,6 +222,12 @@ class _Reporter:
             log.info("simulating", scenario=self.label, sim_minutes=step // self.steps_per_min,
                      of=self.total_steps // self.steps_per_min)
 
+    def finish(self) -> None:
+        """The run reached its last step: the bar shows every minute done (the loop's last step
+        is one before the next minute boundary, so `minute` never reports the last one)."""
+        if self.bar:
+            self.bar.update(self.task, completed=self.bar.tasks[0].total)
+
     def stop(self) -> None:
         if self.bar:
             self.bar.stop()
@@ -263,6 +276,8 @@ def count_vehicles(
                         emptied = True
                         break
                 report.step(step)
+            else:
+                report.finish()
         except (libsumo.TraCIException, libsumo.FatalTraCIError) as err:
             detail = _sumo_errors(error_log) or str(err)
             raise TestbedError(f"{label}: SUMO failed at simulated second {step * step_length:g}: {detail}") from None

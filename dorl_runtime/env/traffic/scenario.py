@@ -13,6 +13,7 @@ import gzip
 import os
 import subprocess
 import xml.etree.ElementTree as ET
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +31,7 @@ class Scenario:
     sumo_args: list[str]  # input options for libsumo.start
     files: dict = field(default_factory=dict)  # role -> original paths, for provenance
     begin: float = 0.0  # the simulation's begin time in seconds
+    begin_given: bool = False  # whether the scenario states its begin (a .sumocfg's <time><begin>)
 
 
 def _split_files(value: str) -> list[str]:
@@ -45,7 +47,9 @@ def _check_xml(path: Path, label: str) -> None:
                 pass
     except ET.ParseError as err:
         raise TestbedError(f"{label}: {path} is not well-formed XML ({err})") from None
-    except OSError as err:
+    except EOFError:
+        raise TestbedError(f"{label}: {path} is truncated (the compressed stream ends early)") from None
+    except (OSError, zlib.error) as err:
         raise TestbedError(f"{label}: cannot read {path} ({err})") from None
 
 
@@ -117,7 +121,7 @@ def from_sumocfg(cfg: str | os.PathLike, workdir: Path) -> Scenario:
         begin = _seconds(begin_el.get("value", "0")) if begin_el is not None else 0.0
     except ValueError:
         raise TestbedError(f"{label}: <begin value={begin_el.get('value')!r}> is not a time") from None
-    return Scenario(label, net_file, ["-c", str(clean)], files, begin)
+    return Scenario(label, net_file, ["-c", str(clean)], files, begin, begin_el is not None)
 
 
 def _seconds(text: str) -> float:

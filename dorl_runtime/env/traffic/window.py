@@ -10,6 +10,7 @@ import gzip
 import math
 import os
 import xml.etree.ElementTree as ET
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,11 +28,13 @@ class Window:
     cell: float
 
     def __post_init__(self) -> None:
-        if self.cell <= 0:
-            raise TestbedError(f"cell size must be positive, got {self.cell}")
+        if not (math.isfinite(self.cell) and self.cell > 0):
+            raise TestbedError(f"cell size must be a positive number of metres, got {self.cell}")
         for name, side in (("width", self.width), ("height", self.height)):
+            if not (math.isfinite(side) and side > 0):
+                raise TestbedError(f"window {name} must be a positive number of metres, got {side}")
             n = side / self.cell
-            if side <= 0 or abs(n - round(n)) > 1e-9:
+            if abs(n - round(n)) > 1e-9:
                 raise TestbedError(f"window {name} {side} m must be a positive multiple of the cell size {self.cell} m")
 
     @property
@@ -77,9 +80,15 @@ def net_bounds(net_file: str | os.PathLike) -> tuple[float, float, float, float]
                     return parts[0], parts[1], parts[2], parts[3]
                 if elem.tag in ("edge", "junction"):
                     break  # <location> comes first in every SUMO network
-    except (OSError, ET.ParseError, ValueError) as err:
-        raise TestbedError(f"network {path}: cannot read it ({err})") from None
+    except (OSError, EOFError, zlib.error, ET.ParseError, ValueError) as err:
+        raise TestbedError(f"network {path}: cannot read it ({_why(err)})") from None
     raise TestbedError(f"network {path}: no <location convBoundary=...> element, is it a SUMO .net.xml?")
+
+
+def _why(err: Exception) -> str:
+    if isinstance(err, EOFError):
+        return "the compressed file is truncated"
+    return f"{type(err).__name__}: {err}" if isinstance(err, zlib.error) else str(err)
 
 
 def window_in_net(net_file: str | os.PathLike, size: tuple[float, float], cell: float,
