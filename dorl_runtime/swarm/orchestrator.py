@@ -22,7 +22,7 @@ on worker threads.
 from __future__ import annotations
 
 import asyncio
-import pickle
+import json
 import secrets
 import sys
 from dataclasses import replace
@@ -194,12 +194,16 @@ class Swarm:
 
 async def _in_worker(args: tuple) -> float | None:
     """`fault_free_cost(*args)` in a fresh interpreter (not fork: this process runs Zenoh's
-    threads; not multiprocessing's spawn: that re-runs the caller's unguarded `__main__`)."""
+    threads; not multiprocessing's spawn: that re-runs the caller's unguarded `__main__`).
+    Arguments and result travel as JSON; the EPOS options in the run command's own encoding."""
+    dataset, max_plans, target, config, agents = args
+    request = {"dataset": dataset, "max_plans": max_plans, "target": target, "agents": list(agents),
+               "command": RunCommand(0, config).to_map()}
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-c", "from dorl_runtime.swarm.orchestrator import fault_free_main; fault_free_main()",
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
     try:
-        out, err = await proc.communicate(pickle.dumps(args))
+        out, err = await proc.communicate(json.dumps(request).encode())
     except asyncio.CancelledError:
         if proc.returncode is None:
             proc.kill()
@@ -207,13 +211,15 @@ async def _in_worker(args: tuple) -> float | None:
         raise
     if proc.returncode != 0:
         raise SwarmError(f"fault-free reference failed (exit {proc.returncode}): {err.decode()[-500:]}")
-    return pickle.loads(out)
+    return json.loads(out)
 
 
 def fault_free_main() -> None:
-    """The worker process: arguments pickled on stdin, the cost pickled on stdout."""
-    args = pickle.loads(sys.stdin.buffer.read())
-    sys.stdout.buffer.write(pickle.dumps(fault_free_cost(*args)))
+    """The worker process: the request as JSON on stdin, the cost (or null) as JSON on stdout."""
+    req = json.loads(sys.stdin.buffer.read())
+    config = RunCommand.from_map(req["command"]).epos
+    cost = fault_free_cost(req["dataset"], req["max_plans"], req["target"], config, tuple(req["agents"]))
+    sys.stdout.write(json.dumps(cost))
 
 
 def fault_free_cost(dataset: str, max_plans: int | None, target: str | None, config: EposConfig,
