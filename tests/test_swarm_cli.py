@@ -186,3 +186,117 @@ def test_swarm_run_checks_its_numbers_first():
                         (["--plans", "0"], "--plans 0"), (["--lease-ms", "50"], "--lease-ms 50")]:
         res = dorl("swarm", "run", "--connect", "tcp/127.0.0.1:9", "--agents", "2", *args, check=False, timeout=60)
         assert res.returncode == 2 and words in res.stderr, res.stderr
+
+
+def test_two_swarm_run_triggers_on_one_running_swarm(tmp_path):
+    # GIVEN a router and three agents that stay up between triggers
+    import sys
+
+    from dorl_runtime.swarm.children import Children
+    from dorl_runtime.swarm.processes import free_port
+
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=3, plans=6, dim=32)
+    port = free_port()
+    env = {**os.environ, "DORL_ZENOH_USER": "dorl", "DORL_ZENOH_PASSWORD": "two-triggers"}
+    env.pop("DORL_AGENT_ID", None)
+    trigger = dorl_command("swarm", "run", "--connect", f"tcp/127.0.0.1:{port}", "--swarm", "again",
+                           "--agents", "3", "--iterations", "4", "--json", "--ready-timeout", "60",
+                           "--run-timeout", "30")
+    outs = []
+    with Children() as kids:
+        router = kids.spawn("router", dorl_command("router", "--listen", f"tcp/127.0.0.1:{port}"),
+                            env=env, stdout=subprocess.PIPE)
+        assert router.proc.stdout.readline().startswith(b"dorl-router ready")
+        for i in range(3):
+            kids.spawn(f"agent-{i}", [sys.executable, "-m", "dorl_runtime.agent", "--id", str(i), "--swarm", "again",
+                                      "--connect", f"tcp/127.0.0.1:{port}", "--dataset", str(ds)], env=env)
+        # WHEN `dorl swarm run` triggers twice in a row (the second with two runs)
+        for extra in ([], ["--runs", "2"]):
+            res = subprocess.run(trigger + extra, env=env, capture_output=True, text=True, timeout=100)
+            assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+            outs.append(json.loads(res.stdout)["runs"])
+    # THEN every run of both triggers completes, numbered above every run before it
+    numbers = [r["run"] for runs in outs for r in runs]
+    assert [len(runs) for runs in outs] == [1, 2]
+    assert all(r["completed"] and r["survivors"] == [0, 1, 2] for runs in outs for r in runs)
+    assert numbers == sorted(set(numbers)), numbers
+
+
+def _netns_names() -> set[str]:
+    out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    return {l.split()[0] for l in out.splitlines() if l.strip()}
+
+
+@pytest.mark.parametrize("netns", [False, True], ids=["loopback", "netns"])
+def test_the_next_start_removes_what_a_killed_orchestrator_left(tmp_path, netns):
+    import shutil
+    import tempfile
+
+    from dorl_runtime.swarm.netns import netns_supported
+    from dorl_runtime.swarm.processes import OWNER_FILE, owner_record
+
+    if netns and not netns_supported():
+        pytest.skip("needs root and `ip netns` (network namespaces)")
+    ds = write_synthetic_dataset(tmp_path / "ds", agents=4, plans=6, dim=32)
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    # the swarms' temporary folder: short (the router's Unix socket lives there) and this test's own
+    scratch = Path(tempfile.mkdtemp(prefix="rp-", dir="/tmp"))
+    env = dict(os.environ, TMPDIR=str(scratch))
+    extra = ["--netns"] if netns else []
+    # a folder a live orchestrator owns (this process), and one whose pid is this process's but
+    # whose start time is not: a dead owner whose pid was reused
+    live, reused = scratch / "dorl-live-1", scratch / "dorl-reused-1"
+    for folder, start_shift in ((live, 0), (reused, 1)):
+        folder.mkdir()
+        rec = owner_record()
+        rec["start"] += start_shift
+        (folder / OWNER_FILE).write_text(json.dumps(rec))
+    proc = subprocess.Popen(
+        dorl_command("swarm", "up", "--dataset", str(ds), "--iterations", "1000000", "--log-dir", str(logs), *extra),
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True, env=env,
+    )
+    try:
+        # GIVEN a swarm in the middle of a very long run
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            ups = [p for p in logs.glob("agent-*.log") if b"agent up" in p.read_bytes()]
+            if len(ups) == 4 and len(processes_mentioning(str(ds))) >= 5:
+                break
+            time.sleep(0.1)  # waiting on other processes' logs: no event to wait on
+        else:
+            pytest.fail("the swarm did not start")
+        mine = [d for d in scratch.glob("dorl-s*")
+                if (d / OWNER_FILE).is_file() and json.loads((d / OWNER_FILE).read_text())["pid"] == proc.pid]
+        assert len(mine) == 1, list(scratch.iterdir())
+        dead = mine[0]
+        assert not reused.exists()  # the swarm's start removed the reused-pid folder already
+        namespaces = set((dead / "namespaces").read_text().split()) if netns else set()
+        assert len(namespaces) == (5 if netns else 0) and namespaces <= _netns_names()
+        # WHEN the orchestrator is killed outright
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        assert _wait_gone(str(ds)) == []
+        # THEN its folder (socket, owner file) and its namespaces are left behind
+        assert (dead / "router.sock").exists() and (dead / OWNER_FILE).exists()
+        assert namespaces <= _netns_names()
+        # AND the next start removes them, and nothing a live orchestrator owns
+        res = subprocess.run(
+            dorl_command("swarm", "up", "--dataset", str(ds), "--iterations", "2", "--json", *extra),
+            capture_output=True, text=True, timeout=90, env=env,
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        assert not dead.exists()
+        assert not namespaces & _netns_names()
+        assert live.exists()
+        assert sorted(p.name for p in scratch.iterdir()) == ["dorl-live-1"]  # the second left nothing
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        for pid in processes_mentioning(str(ds)):
+            os.kill(pid, signal.SIGKILL)
+        for folder in scratch.glob("dorl-s*/namespaces"):
+            for ns in set(folder.read_text().split()) & _netns_names():
+                subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        shutil.rmtree(scratch, ignore_errors=True)

@@ -58,7 +58,8 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     rn.add_argument("--connect", required=True, metavar="ENDPOINT", help="The swarm's router, e.g. tcp/router:7447.")
     rn.add_argument("--swarm", default="default", help="Swarm name (the agents' --swarm).")
     rn.add_argument("--agents", type=int, required=True, help="Wait for agents 0..N-1 to form the tree.")
-    rn.add_argument("--runs", type=int, default=1, help="EPOS runs to trigger (default 1).")
+    rn.add_argument("--runs", type=int, default=1,
+                    help="EPOS runs to trigger (default 1), numbered above the last run the agents have seen.")
     rn.add_argument("--ready-timeout", type=float, default=300.0, help="Bound on waiting for the agents, seconds.")
     rn.add_argument("--run-timeout", type=float, default=120.0, help="Bound on one run, seconds.")
     rn.add_argument("--epos-timeout", type=float, default=1.0, help="Seconds before an EPOS resend.")

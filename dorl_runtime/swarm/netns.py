@@ -14,6 +14,8 @@ by a user-space relay (see `Topology.shape`).
 
 from __future__ import annotations
 
+import os
+import re
 import secrets
 import subprocess
 from dataclasses import dataclass, field
@@ -21,6 +23,8 @@ from dataclasses import dataclass, field
 from dorl_runtime.swarm.wirebytes import iface_bytes
 
 _BASE = (10, 213)
+# The names `Topology` gives its namespaces: dr<tag>r (router), dr<tag>a<agent> (agents).
+_OWN_NAME = re.compile(r"dr[0-9a-f]{4}(r|a[0-9]{1,9})")
 
 
 class NetnsError(RuntimeError):
@@ -78,6 +82,22 @@ def netem_available() -> bool:
     return _NETEM
 
 
+def delete_namespaces(ledger: str) -> list[str]:
+    """Delete the namespaces a `Topology.ledger` lists that still exist (their veth ends go with
+    them); returns their names. Only names `Topology` makes are touched."""
+    try:
+        with open(ledger, encoding="utf-8") as f:
+            names = [l.strip() for l in f if _OWN_NAME.fullmatch(l.strip())]
+    except OSError:
+        return []
+    gone = []
+    for ns in reversed(names):
+        if os.path.exists(f"/var/run/netns/{ns}"):
+            _ip(["netns", "del", ns], check=False)
+            gone.append(ns)
+    return gone
+
+
 @dataclass(frozen=True, slots=True)
 class Link:
     agent: int
@@ -94,7 +114,17 @@ class Topology:
     agents: list[int]
     tag: str = field(default_factory=lambda: secrets.token_hex(2))
     links: dict[int, Link] = field(default_factory=dict)
+    # A file that gets each namespace's name before the namespace exists: what a killed owner
+    # left behind can be found and deleted by the next one (`delete_namespaces`).
+    ledger: str | None = None
     _created: list[str] = field(default_factory=list)
+
+    def _add_netns(self, ns: str) -> None:
+        if self.ledger is not None:
+            with open(self.ledger, "a", encoding="utf-8") as f:
+                f.write(ns + "\n")
+        _ip(["netns", "add", ns])
+        self._created.append(ns)
 
     @property
     def router_ns(self) -> str:
@@ -118,8 +148,7 @@ class Topology:
         if len(rif) > 15:
             raise NetnsError(f"interface name {rif} too long (agent ids must be < 10^9)")
         raddr, aaddr = self._addresses(slot)
-        _ip(["netns", "add", ns])
-        self._created.append(ns)
+        self._add_netns(ns)
         _ip(["link", "add", rif, "netns", self.router_ns, "type", "veth", "peer", "name", "eth0", "netns", ns])
         _ip(["-batch", "-"], ns, stdin=f"addr add {aaddr}/30 dev eth0\nlink set eth0 up\nlink set lo up\n")
         _ip(["-batch", "-"], self.router_ns, stdin=f"addr add {raddr}/30 dev {rif}\nlink set {rif} up\n")
@@ -129,8 +158,7 @@ class Topology:
 
     def __enter__(self) -> "Topology":
         try:
-            _ip(["netns", "add", self.router_ns])
-            self._created.append(self.router_ns)
+            self._add_netns(self.router_ns)
             _ip(["link", "set", "lo", "up"], self.router_ns)
             for a in self.agents:
                 self.add_agent(a)

@@ -5,11 +5,19 @@ On loopback the router listens on a free TCP port; when a fault plan cuts, slows
 kernel without netem — agents a plan will delay connect through a delaying relay instead of the
 router itself. The router also listens on a Unix socket for the orchestrator's own session, off
 the measured links.
+
+Everything a swarm leaves on this machine lives in one scratch folder, `<tmp>/dorl-<swarm>-*`: the
+router's socket, the children's logs (without `--log-dir`), their own temporary files (TMPDIR
+points there, so the router's password file too), `owner.json` (the orchestrator's pid, its start
+time and the boot it ran in) and `namespaces` (each namespace's name, written before it is made).
+A SIGKILLed orchestrator cannot remove them; the next swarm to start does (`reap_dead_runs`),
+for every folder whose owner is no longer that same process — never one a live orchestrator owns.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import shutil
 import socket
@@ -19,11 +27,13 @@ import tempfile
 
 from dorl_runtime.agent.zconf import Credentials
 from dorl_runtime.swarm.children import Child, Children, dorl_command
-from dorl_runtime.swarm.netns import Topology, netem_available
+from dorl_runtime.swarm.netns import Topology, delete_namespaces, netem_available
 from dorl_runtime.swarm.relay import DelayRelay
 from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 from dorl_runtime.swarm.wirebytes import LinkMeter, TcpMeter
 
+OWNER_FILE = "owner.json"  # who made a scratch folder: {"pid", "start", "boot"}
+NETNS_LEDGER = "namespaces"  # the namespaces its topology made, one name a line
 NETNS_ROUTER_PORT = 7447  # the router has its namespace to itself: the standard port is free
 RELAY_PORT = 7448  # delay relays listen here, on each agent's router-side veth address
 
@@ -34,13 +44,92 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+def _start_ticks(pid: int) -> int | None:
+    """When the process started (clock ticks since boot, /proc/PID/stat field 22); None if gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read()
+    except OSError:
+        return None
+    # the command name (field 2) may hold spaces and parentheses: count from its closing one
+    return int(stat[stat.rindex(b")") + 2:].split()[19])
+
+
+def _boot_id() -> str:
+    try:
+        with open("/proc/sys/kernel/random/boot_id", encoding="ascii") as f:
+            return f.read().strip()
+    except OSError:
+        return ""
+
+
+def owner_record(pid: int | None = None) -> dict:
+    """What identifies a process across pid reuse: its pid, start time and boot."""
+    pid = os.getpid() if pid is None else pid
+    return {"pid": pid, "start": _start_ticks(pid), "boot": _boot_id()}
+
+
+def owner_alive(owner: dict) -> bool:
+    """Whether the very process `owner_record` described still runs (not a later one with its pid)."""
+    try:
+        pid = int(owner["pid"])
+        if owner.get("boot", "") != _boot_id():
+            return False
+        if owner.get("start") is None:  # recorded without /proc: the pid is all there is
+            os.kill(pid, 0)
+            return True
+        return _start_ticks(pid) == owner["start"]
+    except PermissionError:
+        return True  # someone else's process has that pid: not ours to judge
+    except (ProcessLookupError, KeyError, TypeError, ValueError):
+        return False
+
+
+def reap_dead_runs(tmp_dir: str | None = None) -> list[str]:
+    """Remove the scratch folders (and the namespaces they list) of orchestrators that died
+    without cleaning up; returns the folders removed. Folders without an owner file, of another
+    user, or of a live owner are left alone."""
+    root = tmp_dir or tempfile.gettempdir()
+    try:
+        entries = [e for e in os.scandir(root) if e.name.startswith("dorl-")]
+    except OSError:
+        return []
+    removed = []
+    uid = os.getuid()
+    for entry in entries:
+        try:
+            if not entry.is_dir(follow_symlinks=False) or entry.stat(follow_symlinks=False).st_uid != uid:
+                continue
+            with open(os.path.join(entry.path, OWNER_FILE), encoding="utf-8") as f:
+                owner = json.load(f)
+        except (OSError, ValueError):
+            continue
+        if not isinstance(owner, dict) or owner_alive(owner):
+            continue
+        delete_namespaces(os.path.join(entry.path, NETNS_LEDGER))
+        shutil.rmtree(entry.path, ignore_errors=True)
+        removed.append(entry.path)
+    return removed
+
+
+def _make_scratch(swarm: str) -> str:
+    """A fresh `dorl-<swarm>-*` folder that names its owner (this process) from the start."""
+    path = tempfile.mkdtemp(prefix=f"dorl-{swarm}-")
+    part = os.path.join(path, OWNER_FILE + ".part")
+    with open(part, "w", encoding="utf-8") as f:
+        json.dump(owner_record(), f)
+    os.replace(part, os.path.join(path, OWNER_FILE))  # a reaper sees a whole record or none
+    return path
+
+
 class SwarmProcesses:
     """Starts and stops the router and agent processes of one swarm (and their namespaces)."""
 
     def __init__(self, spec: SwarmSpec, credentials: Credentials) -> None:
         self.spec = spec
         self.credentials = credentials
-        self._tmp = tempfile.mkdtemp(prefix=f"dorl-{spec.swarm}-")
+        self.reaped = reap_dead_runs()  # what SIGKILLed orchestrators before this one left
+        self._tmp = _make_scratch(spec.swarm)
         self.children = Children(log_dir=spec.log_dir or self._tmp)
         self.topology: Topology | None = None
         self.port = 0
@@ -57,7 +146,7 @@ class SwarmProcesses:
     async def start_router(self) -> None:
         spec = self.spec
         if spec.needs_netns:
-            self.topology = Topology(list(spec.agents))
+            self.topology = Topology(list(spec.agents), ledger=os.path.join(self._tmp, NETNS_LEDGER))
             self.topology.__enter__()
             self.port = NETNS_ROUTER_PORT
             listen = [f"tcp/0.0.0.0:{self.port}"]
@@ -130,6 +219,7 @@ class SwarmProcesses:
         env = dict(os.environ)
         env["DORL_ZENOH_USER"] = self.credentials.user
         env["DORL_ZENOH_PASSWORD"] = self.credentials.password
+        env["TMPDIR"] = self._tmp  # what the children write there goes with the scratch folder
         return env
 
     # --- while running --------------------------------------------------------------------------
