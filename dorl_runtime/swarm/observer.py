@@ -43,6 +43,10 @@ class SwarmObserver:
         self.views: dict[int, tuple[int, str]] = {}  # agent → (members, digest) as last reported
         self.view_seen: dict[int, float] = {}  # agent → when (monotonic) its last view arrived
         self.sparse: dict[int, bool] = {}  # agent → whether its plans are sparse (cost model)
+        # agent → (the tree run it holds, -1 before its first; messages it rejected so far), from
+        # its reports' envelope and body, and when (monotonic) the last of them arrived
+        self.runs: dict[int, tuple[int, int]] = {}
+        self.runs_seen: dict[int, float] = {}
         self._samples: asyncio.Queue = asyncio.Queue()
         self._listeners: list[asyncio.Queue] = []
         self._subs: list = []
@@ -86,6 +90,9 @@ class SwarmObserver:
             except EnvelopeRejected as rej:
                 log.warning("report rejected", key=key, reason=rej.reason)
                 continue
+            rejected = body.get("rejected")
+            self.runs[body["agent"]] = (env.run, rejected if type(rejected) is int else 0)
+            self.runs_seen[body["agent"]] = time.monotonic()
             if body["ev"] == "view" and isinstance(body.get("digest"), str):
                 self.views[body["agent"]] = (body.get("members", 0), body["digest"])
                 self.view_seen[body["agent"]] = time.monotonic()
@@ -121,6 +128,28 @@ class SwarmObserver:
                     self.ctl({"cmd": "status"})  # agents that started before our subscriber
                 if await next_within(q, min(left, 1.0)) is None:
                     self.ctl({"cmd": "status"})
+        finally:
+            self.unlisten(q)
+
+    async def ask_runs(self, agents: list[int], timeout: float) -> dict[int, tuple[int, int]]:
+        """Every listed agent's (last run, rejected so far) from a report that arrived after this
+        call began (each is asked for its status, again every second); those that answer within
+        `timeout`."""
+        since = time.monotonic()
+
+        def waiting() -> list[int]:
+            return [a for a in agents if self.runs_seen.get(a, since - 1) < since]
+
+        deadline = since + timeout
+        q = self.listen()
+        try:
+            while waiting() and (left := deadline - time.monotonic()) > 0:
+                self.ctl({"cmd": "status"})
+                end = time.monotonic() + min(left, 1.0)
+                while waiting() and (wait := end - time.monotonic()) > 0:
+                    await next_within(q, wait)
+            late = set(waiting())
+            return {a: self.runs[a] for a in agents if a in self.runs and a not in late}
         finally:
             self.unlisten(q)
 

@@ -25,11 +25,9 @@ import asyncio
 import json
 import secrets
 import sys
-import time
 from dataclasses import replace
 
 from dorl_runtime.agent.commands import RunCommand
-from dorl_runtime.agent.envelope import EnvelopeRejected, Kind, open_envelope, unpack_map
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.zconf import Credentials
 from dorl_runtime.epos.costs import needs_goal
@@ -56,7 +54,6 @@ class Swarm:
         self.creds = spec.credentials or Credentials("dorl", secrets.token_urlsafe(18))
         self.processes = SwarmProcesses(spec, self.creds)
         self.observer = SwarmObserver(self.keys)
-        self.agent_runs = AgentRuns(self.keys)
         self.run_counter = 0
         self._references: dict[str, asyncio.Task] = {}  # (agents, configuration) → fault-free cost
 
@@ -98,7 +95,6 @@ class Swarm:
             self.processes.spawn_agents()
         else:  # join a running swarm as an observer
             self.observer.open(spec.connect, spec.credentials, spec.lease_ms)
-        self.agent_runs.open(self.observer.session)
         await self.wait_formed(spec.agents, spec.ready_timeout_s)
 
     async def _stop(self) -> None:
@@ -112,7 +108,6 @@ class Swarm:
         for task in self._references.values():
             task.cancel()  # kills its worker process
         await asyncio.gather(*self._references.values(), return_exceptions=True)
-        self.agent_runs.close()
         await self.observer.close()
         await self.processes.close()
 
@@ -125,7 +120,7 @@ class Swarm:
         """A run number above every run the agents have seen: on a swarm that already ran (an
         earlier `dorl swarm run`) numbering from 0 again would have every agent refuse the run
         command as stale. Asks every agent for its last run; never below this swarm's counter."""
-        seen = await self.agent_runs.ask(self.observer, self.spec.agents, self.spec.ready_timeout_s)
+        seen = await self.observer.ask_runs(self.spec.agents, self.spec.ready_timeout_s)
         return max([self.run_counter - 1, *(r for r, _ in seen.values())]) + 1
 
     def alive_agents(self) -> list[int]:
@@ -142,7 +137,7 @@ class Swarm:
         # A restarted or unfrozen agent must be back in every view before the run starts, and
         # the view must be fresh: one remembered from before may hide a link that has lapsed.
         await self.wait_formed(members, spec.ready_timeout_s, fresh=True)
-        rejected_before = {a: n for a, (_, n) in self.agent_runs.seen.items()}
+        rejected_before = {a: n for a, (_, n) in self.observer.runs.items()}
         report = RunReport(run)
         report.missing_at_start = self._missing(members)
         report.faults = [FaultRecord(f, []) for f in (spec.faults.for_run(run) if spec.faults else [])]
@@ -178,7 +173,7 @@ class Swarm:
         silent = [a for a in members if a not in started and a in alive]
         if not silent:
             return
-        seen = await self.agent_runs.ask(self.observer, silent, min(5.0, self.spec.ready_timeout_s))
+        seen = await self.observer.ask_runs(silent, min(5.0, self.spec.ready_timeout_s))
         stale = {a: seen[a] for a in silent if a in seen and seen[a][0] >= report.run}
         if not stale:
             return
@@ -276,72 +271,3 @@ async def swarm_up(spec: SwarmSpec, runs: int) -> list[RunReport]:
         # a swarm that already runs (`dorl swarm run`): number on from the last run its agents saw
         swarm.run_counter = await swarm.next_free_run()
         return [await swarm.run() for _ in range(runs)]
-
-
-class AgentRuns:
-    """Each agent's last run and count of rejected messages, as its own reports carry them (the
-    report envelope's run: the tree run it holds, -1 before its first; the body's `rejected`).
-    A second subscriber on the observer's session: the observer's reports drop the envelope."""
-
-    def __init__(self, keys: Keys) -> None:
-        self.keys = keys
-        self.seen: dict[int, tuple[int, int]] = {}  # agent → (last run, rejected so far)
-        self._at: dict[int, float] = {}  # agent → when (monotonic) its last report arrived
-        self._queues: list[asyncio.Queue] = []
-        self._sub = None
-
-    def open(self, session) -> None:
-        loop = asyncio.get_running_loop()
-
-        def on_report(sample) -> None:
-            try:
-                loop.call_soon_threadsafe(self._on_payload, bytes(sample.payload.to_bytes()))
-            except RuntimeError:  # the loop has closed
-                pass
-
-        self._sub = session.declare_subscriber(self.keys.report_all, on_report)
-
-    def _on_payload(self, payload: bytes) -> None:
-        try:
-            env = open_envelope(payload, self.keys.swarm)
-            if env.kind is not Kind.REPORT:
-                return
-            body = unpack_map(env.body, {"ev": str, "agent": int})
-        except EnvelopeRejected:
-            return  # the observer logs it
-        rejected = body.get("rejected")
-        self.seen[body["agent"]] = (env.run, rejected if type(rejected) is int else 0)
-        self._at[body["agent"]] = time.monotonic()
-        for q in self._queues:
-            q.put_nowait(body["agent"])
-
-    async def ask(self, observer: SwarmObserver, agents: list[int], timeout: float) -> dict[int, tuple[int, int]]:
-        """Every listed agent's (last run, rejected) from a report that arrived after this call
-        began (each is asked for its status, again every second); those that answer within `timeout`."""
-        since = time.monotonic()
-        q: asyncio.Queue = asyncio.Queue()
-        self._queues.append(q)
-        try:
-            deadline = since + timeout
-            while True:
-                waiting = [a for a in agents if self._at.get(a, since - 1) < since]
-                left = deadline - time.monotonic()
-                if not waiting or left <= 0:
-                    return {a: self.seen[a] for a in agents if a in self.seen and a not in waiting}
-                observer.ctl({"cmd": "status"})
-                try:
-                    async with asyncio.timeout(min(left, 1.0)):
-                        while any(self._at.get(a, since - 1) < since for a in waiting):
-                            await q.get()
-                except TimeoutError:
-                    pass  # ask again
-        finally:
-            self._queues.remove(q)
-
-    def close(self) -> None:
-        if self._sub is not None:
-            try:
-                self._sub.undeclare()
-            except Exception:
-                pass
-            self._sub = None
