@@ -8,7 +8,6 @@ each of many agent processes small.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import sys
 
 import zenoh
@@ -18,14 +17,16 @@ from dorl_runtime.agent.keys import check_name
 from dorl_runtime.agent.options import (
     StartupError, add_agent_options, credentials_from_args, resolve_id, tls_from_args,
 )
-from dorl_runtime.agent.process import AgentOptions, run_agent
-from dorl_runtime.agent.runtime import AgentData
 from dorl_runtime.agent.zconf import ZenohOptions
-from dorl_runtime.logs import configure_logging
 
 
 def run(args: argparse.Namespace) -> int:
     """Join the swarm and serve until stopped; StartupError when the options or the router refuse."""
+    # the process (asyncio, numpy, the runtime; structlog below): ~0.3 s that `--help` need not pay
+    import asyncio
+    from dorl_runtime.agent.process import AgentOptions, run_agent
+    from dorl_runtime.agent.runtime import AgentData
+
     agent = resolve_id(args.id, args.id_offset)
     try:
         check_name("swarm name", args.swarm)
@@ -61,6 +62,9 @@ def standalone_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = standalone_parser().parse_args(["agent", *(sys.argv[1:] if argv is None else argv)])
+    # structlog with rich's tracebacks: ~0.1 s, paid once the agent runs, not by --help
+    from dorl_runtime.logs import configure_logging
+
     configure_logging(args.log_json, args.log_level)
     try:
         return int(args.func(args) or 0)
