@@ -20,6 +20,27 @@ pytestmark = pytest.mark.timeout(120)
 
 
 
+def _wait_swarm_up(logs: Path, ds: Path, agents: int) -> None:
+    """Until every agent has logged "agent up" and the router and agents run (their command lines
+    name the dataset)."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        ups = [p for p in logs.glob("agent-*.log") if b"agent up" in p.read_bytes()]
+        if len(ups) == agents and len(processes_mentioning(str(ds))) >= agents + 1:
+            return
+        time.sleep(0.1)  # waiting on other processes' logs: no event to wait on
+    pytest.fail("the swarm did not start")
+
+
+def _kill_swarm(proc: subprocess.Popen, ds: Path) -> None:
+    """Clean-up whatever a test left: the orchestrator's process group, then any agent or router."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    for pid in processes_mentioning(str(ds)):
+        os.kill(pid, signal.SIGKILL)
+
+
 def _wait_gone(marker: str, timeout: float = 15.0) -> list[int]:
     deadline = time.monotonic() + timeout
     left = processes_mentioning(marker)
@@ -76,14 +97,7 @@ def test_no_orphans_when_the_orchestrator_stops(tmp_path, sig):
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
     )
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            ups = [p for p in logs.glob("agent-*.log") if b"agent up" in p.read_bytes()]
-            if len(ups) == 4 and len(processes_mentioning(str(ds))) >= 5:
-                break
-            time.sleep(0.1)  # waiting on other processes' logs: no event to wait on
-        else:
-            pytest.fail("the swarm did not start")
+        _wait_swarm_up(logs, ds, agents=4)
         # WHEN the orchestrator gets Ctrl-C, or is killed outright
         proc.send_signal(sig)
         proc.wait(timeout=30)
@@ -92,11 +106,7 @@ def test_no_orphans_when_the_orchestrator_stops(tmp_path, sig):
         if sig == signal.SIGINT:
             assert proc.returncode == 130
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        for pid in processes_mentioning(str(ds)):
-            os.kill(pid, signal.SIGKILL)
+        _kill_swarm(proc, ds)
 
 
 def test_swarm_up_with_a_fault_plan(tmp_path):
@@ -258,14 +268,7 @@ def test_the_next_start_removes_what_a_killed_orchestrator_left(tmp_path, netns)
     )
     try:
         # GIVEN a swarm in the middle of a very long run
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            ups = [p for p in logs.glob("agent-*.log") if b"agent up" in p.read_bytes()]
-            if len(ups) == 4 and len(processes_mentioning(str(ds))) >= 5:
-                break
-            time.sleep(0.1)  # waiting on other processes' logs: no event to wait on
-        else:
-            pytest.fail("the swarm did not start")
+        _wait_swarm_up(logs, ds, agents=4)
         mine = [d for d in scratch.glob("dorl-s*")
                 if (d / OWNER_FILE).is_file() and json.loads((d / OWNER_FILE).read_text())["pid"] == proc.pid]
         assert len(mine) == 1, list(scratch.iterdir())
@@ -291,11 +294,7 @@ def test_the_next_start_removes_what_a_killed_orchestrator_left(tmp_path, netns)
         assert live.exists()
         assert sorted(p.name for p in scratch.iterdir()) == ["dorl-live-1"]  # the second left nothing
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        for pid in processes_mentioning(str(ds)):
-            os.kill(pid, signal.SIGKILL)
+        _kill_swarm(proc, ds)
         for folder in scratch.glob("dorl-s*/namespaces"):
             for ns in set(folder.read_text().split()) & _netns_names():
                 subprocess.run(["ip", "netns", "del", ns], capture_output=True)
