@@ -22,8 +22,10 @@ SWARM_MODULES = {
     "test_swarm_cli.py",
     "test_swarm_deploy.py",
     "test_swarm_faults.py",
+    "test_swarm_fly.py",
     "test_swarm_netns.py",
     "test_swarm_run.py",
+    "test_world_service.py",
     "test_zenoh_auth.py",
 }
 SWARM_TESTS = {"test_examples.py::test_swarm_with_a_fault_plan"}

@@ -3,10 +3,12 @@
 Read from the source with `ast` (nothing is imported), so a violation names the file and line.
 Layers, lowest first (a module may import its own layer and the ones below it, never above):
 
-    config.py, logs.py, atomic.py  <-  env/  <-  epos/  <-  agent/, coordinator/  <-  methods/
+    config.py, logs.py, atomic.py  <-  env/, policy/  <-  epos/  <-  agent/, coordinator/  <-  methods/, world/
     <-  swarm/, experiments/  <-  cli/  <-  __main__
 
-agent/ is what every drone process loads: it must not reach torch or the learner.
+agent/ is what every drone process loads: it must not reach torch or the learner. world/ (the
+simulated swarm's stand-in for physics) holds the truth, never a learner: no torch, no
+coordinator/ although it sits above it.
 """
 
 from __future__ import annotations
@@ -23,10 +25,10 @@ PACKAGE = "dorl_runtime"
 
 LAYERS: dict[str, int] = {
     "__init__": 0, "config": 0, "logs": 0, "atomic": 0,
-    "env": 1,
+    "env": 1, "policy": 1,
     "epos": 2,
     "agent": 3, "coordinator": 3,
-    "methods": 4,
+    "methods": 4, "world": 4,
     "swarm": 5, "experiments": 5,
     "cli": 6,
     "__main__": 7,  # `python -m dorl_runtime` runs the cli
@@ -35,7 +37,13 @@ LAYERS: dict[str, int] = {
 # allowed by default: agent and coordinator, swarm and experiments stay independent)
 SAME_LAYER_ALLOWED: set[tuple[str, str]] = set()
 # third-party modules a part must never import, even lazily
-FORBIDDEN_EXTERNAL = {"agent": {"torch", "tensorboard", "matplotlib", "libsumo"}}
+FORBIDDEN_EXTERNAL = {
+    "agent": {"torch", "tensorboard", "matplotlib", "libsumo"},
+    "world": {"torch", "tensorboard", "matplotlib", "libsumo"},
+    "policy": {"torch", "tensorboard", "matplotlib", "libsumo"},
+}
+# parts of dorl_runtime a part must never import although the layers would allow it
+FORBIDDEN_INTERNAL = {"world": {"coordinator"}}
 
 
 @dataclass(frozen=True)
@@ -185,6 +193,13 @@ def test_imports_respect_the_layers():
 def test_forbidden_third_party_imports(part):
     bad = [_where(i) for i in IMPORTS if _part(i.source) == part and i.target.split(".")[0] in FORBIDDEN_EXTERNAL[part]]
     assert not bad, f"{part}/ must stay small (it runs in every drone process):\n" + "\n".join(bad)
+
+
+@pytest.mark.parametrize("part", sorted(FORBIDDEN_INTERNAL))
+def test_forbidden_internal_imports(part):
+    bad = [_where(i) for i in IMPORTS if _part(i.source) == part and i.target.startswith(PACKAGE + ".")
+           and _part(i.target) in FORBIDDEN_INTERNAL[part]]
+    assert not bad, f"{part}/ must not import {sorted(FORBIDDEN_INTERNAL[part])}:\n" + "\n".join(bad)
 
 
 def test_imports_inside_functions_say_why():

@@ -9,6 +9,7 @@ from dorl_runtime.env.baselines import greedy_execution
 from dorl_runtime.env.episodes import run_episode, summarise
 from dorl_runtime.env.parallel import DroneSensingEnv
 from dorl_runtime.env.selection import RandomSelector, SequentialGreedySelector, aggregate
+from dorl_runtime.env.streams import epos_seed
 from dorl_runtime.env.world import World, WorldError
 from dorl_runtime.epos.selector import EposSelector
 
@@ -63,16 +64,18 @@ def test_step_executes_the_selected_plans_against_the_truth():
     w = World(CFG, V, SequentialGreedySelector())
     w.reset(seed=2)
     period, v_hat = w.period, w.prediction.copy()
-    book, acts = w.book, np.array([0, 1, 2, 3, 4, 5])
+    acts = np.array([0, 1, 2, 3, 4, 5])
+    book = w.plans(acts)  # the plans the step will choose from, one group per drone
     cands = [book.candidates(u, a) for u, a in enumerate(acts)]
+    # the selector's own choice on the same candidates, with the period's EPOS seed
+    picks = SequentialGreedySelector().select(cands, w.target.ravel().astype(float), seed=epos_seed(2, 0)).indices
     out = w.step(acts)
-    # re-derive the aggregate from the selector's own choice on the same candidates
-    # every drone flew a plan of the group of its direction, and the aggregate is their sum
+    assert np.array_equal(w.book.ones, book.ones) and np.array_equal(w.book.cost, book.cost)
+    # every drone flew the chosen plan of the group of its direction; the aggregate is their sum
     expected = np.zeros(64 * 30, dtype=int)
-    for u, a in enumerate(acts):
-        group = [tuple(book.visits[book.index(u, a, l)]) for l in range(16)]
-        l = group.index(tuple(out.visits[u]))
+    for u, (a, l) in enumerate(zip(acts, picks)):
         np.add.at(expected, cands[u].ones[l], 1)
+        assert np.array_equal(out.visits[u], book.visits[book.index(u, a, l)])
     assert np.array_equal(out.aggregate.ravel(), expected)
     truth = V[period].astype(float)
     p = out.aggregate
@@ -130,7 +133,8 @@ def test_world_refuses_a_testbed_of_the_wrong_shape():
 def test_selectors_choose_from_each_agents_own_plans():
     w = World(CFG, synthetic_values())
     w.reset(seed=0)
-    cands = [w.book.candidates(u, 1) for u in range(CFG.drones)]
+    book = w.plans(np.ones(CFG.drones, dtype=int))
+    cands = [book.candidates(u, 1) for u in range(CFG.drones)]
     res = SequentialGreedySelector().select(cands, np.ones(64 * 30), seed=0)
     assert len(res.indices) == CFG.drones
     assert all(0 <= i < len(c) for i, c in zip(res.indices, cands))

@@ -25,7 +25,8 @@ def test_epos_matches_the_target_better_than_random_choices():
     w = World(CFG, tb.values, EposSelector())
     w.reset(seed=1)
     acts = np.arange(CFG.drones) % 9
-    cands = [w.book.candidates(u, int(a)) for u, a in enumerate(acts)]
+    book = w.plans(acts)
+    cands = [book.candidates(u, int(a)) for u, a in enumerate(acts)]
     goal = w.target.ravel().astype(float)
 
     def rmse(idx):

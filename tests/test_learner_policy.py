@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from dorl_runtime.coordinator.numpy_policy import (
+from dorl_runtime.policy.numpy_policy import (
     NumpyPolicy,
     PolicyFileError,
     PolicyRunner,
@@ -121,6 +121,6 @@ def test_policy_refuses_a_scenario_it_cannot_read():
 
 
 def test_numpy_policy_module_does_not_import_torch():
-    code = ("import sys, dorl_runtime.coordinator.numpy_policy, dorl_runtime.methods.registry; "
+    code = ("import sys, dorl_runtime.policy.numpy_policy, dorl_runtime.methods.registry; "
             "sys.exit(1 if 'torch' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0, "agents must run the policy without torch"

@@ -56,7 +56,7 @@ class RememberTheSignal:
 
 
 def greedy_success(trainer: Trainer, env, seeds) -> float:
-    ro = collect(env, trainer.learner.actor, None, seeds, rng=None)
+    ro = collect(env, trainer.learner.actor, None, seeds, sample=False)
     return float((ro.actions == env.signal[None, :, None]).mean())
 
 

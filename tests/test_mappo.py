@@ -14,7 +14,7 @@ from dorl_runtime.coordinator.trainer import TIMING_COLUMNS
 from dorl_runtime.env.timeslot import TimeslotWorld
 from dorl_runtime.env.traffic.testbed import load_testbed
 from dorl_runtime.env.vecenv import TimeslotVecEnv, VecMultiAgentEnv
-from dorl_runtime.env.world import World
+from dorl_runtime.env.world import World, WorldError
 from cli_helpers import dorl
 
 TINY = ["--drones", "3", "--periods", "2"]
@@ -80,16 +80,18 @@ def test_padded_steps_are_flagged_invalid_and_carry_no_reward(values):
 
 
 def test_the_timeslot_world_flies_the_same_episodes_without_a_plan_book(values):
-    # MAPPO's world skips DO-RL's plan generation; its draws came after the episode start, so
-    # nothing a MAPPO episode sees changes
+    # MAPPO's world never generates DO-RL's plans (a world that may, generates them only in
+    # step(), which the timeslot world never calls), so nothing a MAPPO episode sees changes
     cfg = ScenarioConfig(drones=4, periods=2)
     lean, full = TimeslotWorld(cfg, values), TimeslotWorld(cfg, values)
     full.world = World(cfg, values, selector=None)
-    assert lean.world.book is None
     rng = np.random.default_rng(2)
     for w in (lean, full):
         w.reset(seed=11)
-    assert full.world.book is not None and lean.world.start == full.world.start
+    assert lean.world.start == full.world.start
+    with pytest.raises(WorldError, match="generates no plans"):
+        lean.world.plans(np.zeros(4, dtype=int))
+    assert full.world.plans(np.zeros(4, dtype=int)).total == 4 * cfg.plans.per_group
     while not lean.done:
         acts = rng.integers(0, 9, 4)
         (r1, o1), (r2, o2) = lean.step(acts), full.step(acts)

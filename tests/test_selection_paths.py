@@ -56,14 +56,15 @@ def test_book_groups_are_the_book_plans():
     w = World(CFG, synthetic_values(40, 16, 10))
     w.reset(seed=2)
     acts = np.array([0, 3, 8, 1, 1, 5])
-    cands = w.book.candidate_groups(acts)
+    book = w.plans(acts)
+    cands = book.candidate_groups(acts)
     for u, a in enumerate(acts):
         for l in range(CFG.plans.per_group):
-            p = w.book.index(u, int(a), l)
-            assert np.array_equal(np.sort(w.book.plan_ones(p)), cands[u].plan(l))
-        assert np.array_equal(cands[u].costs, w.book.cost[w.book.index(u, int(a), 0) :][: CFG.plans.per_group])
+            p = book.index(u, int(a), l)
+            assert np.array_equal(np.sort(book.plan_ones(p)), cands[u].plan(l))
+        assert np.array_equal(cands[u].costs, book.cost[book.index(u, int(a), 0) :][: CFG.plans.per_group])
     picks = [0] * CFG.drones
-    assert aggregate(cands, picks).sum() == sum(len(w.book.plan_ones(w.book.index(u, int(a), 0))) for u, a in enumerate(acts))
+    assert aggregate(cands, picks).sum() == sum(len(book.plan_ones(book.index(u, int(a), 0))) for u, a in enumerate(acts))
 
 
 def _iterations(cfg):

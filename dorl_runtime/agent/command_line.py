@@ -15,7 +15,7 @@ import zenoh
 from dorl_runtime.agent import AGENT_HELP
 from dorl_runtime.agent.keys import check_name
 from dorl_runtime.agent.options import (
-    StartupError, add_agent_options, credentials_from_args, resolve_id, tls_from_args,
+    StartupError, add_agent_options, check_agent_mode, credentials_from_args, resolve_id, tls_from_args,
 )
 from dorl_runtime.agent.zconf import ZenohOptions
 
@@ -24,10 +24,13 @@ def run(args: argparse.Namespace) -> int:
     """Join the swarm and serve until stopped; StartupError when the options or the router refuse."""
     # the process (asyncio, numpy, the runtime; structlog below): ~0.3 s that `--help` need not pay
     import asyncio
+    from dorl_runtime.agent.flight import FlightTimeouts
     from dorl_runtime.agent.process import AgentOptions, run_agent
     from dorl_runtime.agent.runtime import AgentData
 
+    check_agent_mode(args)
     agent = resolve_id(args.id, args.id_offset)
+    data = brain = None
     try:
         check_name("swarm name", args.swarm)
         zopts = ZenohOptions(
@@ -35,17 +38,33 @@ def run(args: argparse.Namespace) -> int:
             credentials=credentials_from_args(args), tls=tls_from_args(args),
             connect_timeout_ms=args.connect_timeout_ms,
         )
-        data = AgentData.from_dataset(args.dataset, agent, args.plans, args.target)
-    except (ValueError, OSError) as err:  # DatasetError is a ValueError
+        if args.method is None:
+            data = AgentData.from_dataset(args.dataset, agent, args.plans, args.target)
+        else:
+            brain = _drone_brain(args, agent)
+    except (ValueError, OSError) as err:  # DatasetError, ConfigError, PolicyFileError are ValueErrors
         raise StartupError(str(err)) from None
     opts = AgentOptions(
         agent=agent, swarm=args.swarm, zenoh=zopts, dataset=args.dataset, max_plans=args.plans,
         incarnation=args.incarnation, epos_timeout_s=args.epos_timeout,
+        flight=FlightTimeouts(run_s=args.run_timeout, sense_s=args.sense_timeout),
     )
     try:
-        return asyncio.run(run_agent(opts, data))
+        return asyncio.run(run_agent(opts, data, brain))
     except zenoh.ZError as err:  # cannot reach the router, or refused by it
         raise StartupError(f"agent {agent}: cannot join the swarm: {err}") from None
+
+
+def _drone_brain(args: argparse.Namespace, agent: int):
+    """A flying drone's brain from its scenario (the world's) and, for do-rl, its policy file."""
+    # pydantic (the scenario) and the world model's numpy code: only a flying drone needs them
+    from dorl_runtime.agent.drone import DroneBrain
+    from dorl_runtime.config import apply_overrides, load_config
+    from dorl_runtime.policy.numpy_policy import NumpyPolicy
+
+    cfg = apply_overrides(load_config(args.config), list(args.overrides))
+    policy = NumpyPolicy.load(args.policy) if args.method == "do-rl" else None
+    return DroneBrain(cfg, agent, args.method, policy, sample=args.sample)
 
 
 def standalone_parser() -> argparse.ArgumentParser:

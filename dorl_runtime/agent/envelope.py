@@ -29,6 +29,7 @@ class Kind(IntEnum):
     CTL = 3
     REPORT = 4
     VIEW = 5  # view agreement after a failure (sync to the new root, resume from it)
+    WORLD = 6  # between a drone and the world service: episode starts, flights, readings
 
 
 class EnvelopeRejected(Exception):

@@ -5,6 +5,11 @@
     dorl/<swarm>/share/<from>               all-to-all comparison mode: a plan shared with all
     dorl/<swarm>/ctl                        orchestrator → agents: start a run, stop
     dorl/<swarm>/report/<id>                agents → orchestrator: views, iterations, results
+    dorl/<swarm>/world/ctl                  orchestrator → world: start an episode, stop
+    dorl/<swarm>/world/episode              world → drones: an episode starts (public prior)
+    dorl/<swarm>/world/sense                the world's queryable: a drone's flight in, its readings back
+    dorl/<swarm>/world/report               world → orchestrator: ground-truth periods and episodes
+    dorl/<swarm>/world/alive/<incarnation>  liveliness token of the world service
 
 Point-to-point messages are puts on the receiver's own key, so the router forwards each one to
 exactly one subscriber: a tree iteration costs 2·(U − 1) deliveries, not a broadcast.
@@ -68,6 +73,31 @@ class Keys:
     @property
     def report_all(self) -> str:
         return f"{self.prefix}/report/*"
+
+    # -- the world service (a simulation's stand-in for physics; no real swarm has one) --------
+
+    @property
+    def world_ctl(self) -> str:
+        return f"{self.prefix}/world/ctl"
+
+    @property
+    def world_episode(self) -> str:
+        return f"{self.prefix}/world/episode"
+
+    @property
+    def world_sense(self) -> str:
+        return f"{self.prefix}/world/sense"
+
+    @property
+    def world_report(self) -> str:
+        return f"{self.prefix}/world/report"
+
+    def world_alive(self, incarnation: int) -> str:
+        return f"{self.prefix}/world/alive/{incarnation}"
+
+    @property
+    def world_alive_all(self) -> str:
+        return f"{self.prefix}/world/alive/*"
 
     def parse_alive(self, key: str) -> tuple[str, int] | None:
         """(id, incarnation) of a liveliness key, None for anything else."""

@@ -68,8 +68,9 @@ def add_agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", required=True,
                    help="Router endpoint, e.g. tcp/router:7447 (repeatable for several routers).")
     p.add_argument("--swarm", default="default", help="Swarm name: the key prefix dorl/<swarm>/.")
-    p.add_argument("--dataset", required=True, metavar="DIR",
-                   help="I-EPOS dataset folder; the agent reads only its own plans and the target.")
+    p.add_argument("--dataset", metavar="DIR",
+                   help="I-EPOS dataset folder; the agent reads only its own plans and the target "
+                   "(an EPOS agent; without it, --method makes the agent a flying drone).")
     p.add_argument("--plans", type=int, default=None, help="Use at most this many plans.")
     p.add_argument("--target", metavar="FILE", help="Goal file, when the dataset folder has several.")
     p.add_argument("--incarnation", type=int, default=0,
@@ -78,7 +79,33 @@ def add_agent_options(p: argparse.ArgumentParser) -> None:
                    help="Seconds an EPOS wait lasts before the core resends and reports a stall.")
     p.add_argument("--connect-timeout-ms", type=int, default=5000,
                    help="How long to keep trying the router at start (default 5000).")
+    f = p.add_argument_group("a flying drone (DO-RL swarm: `dorl world` holds the traffic)")
+    f.add_argument("--method", choices=("do-rl", "epos", "greedy"),
+                   help="Fly as a drone with this method instead of serving a plan dataset.")
+    f.add_argument("--config", "--scenario", dest="config", metavar="FILE",
+                   help="Scenario configuration (.toml or .yaml), as the world's.")
+    f.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="Override one scenario field (repeatable), as the world's.")
+    f.add_argument("--policy", metavar="FILE", help="The policy .npz a do-rl drone flies.")
+    f.add_argument("--sample", action="store_true",
+                   help="Sample the policy's action (training) instead of taking the most likely one.")
+    f.add_argument("--run-timeout", type=float, default=60.0,
+                   help="Bound on one EPOS run of a period, seconds (default 60).")
+    f.add_argument("--sense-timeout", type=float, default=5.0,
+                   help="Bound on one query to the world, seconds; asked again up to 12 times (default 5).")
     add_zenoh_options(p)
+
+
+def check_agent_mode(args: argparse.Namespace) -> None:
+    """An agent either serves a dataset or flies; say which options are missing or clash."""
+    if args.method is None and args.dataset is None:
+        raise StartupError("give --dataset DIR (an EPOS agent) or --method do-rl|epos|greedy (a flying drone)")
+    if args.method is not None and args.dataset is not None:
+        raise StartupError("--dataset and --method exclude each other: an agent serves a dataset or flies")
+    if args.method == "do-rl" and not args.policy:
+        raise StartupError("--method do-rl needs --policy FILE (the policy .npz the drone flies)")
+    if args.method is None and (args.config or args.overrides or args.policy):
+        raise StartupError("--config, --set and --policy are for a flying drone (--method)")
 
 
 def resolve_id(text: str, offset: int = 0) -> int:

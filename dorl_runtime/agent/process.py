@@ -16,13 +16,18 @@ import asyncio
 import signal
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import zenoh
 
+from dorl_runtime.agent.flight import FlightLoop, FlightTimeouts
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.runtime import AgentData, AgentRuntime
 from dorl_runtime.agent.zconf import ZenohOptions, open_session
 from dorl_runtime.logs import get_logger
+
+if TYPE_CHECKING:  # a flying drone's brain (pydantic, the world model): built by the command line
+    from dorl_runtime.agent.drone import DroneBrain
 
 _STOP = object()
 
@@ -32,11 +37,12 @@ class AgentOptions:
     agent: int
     swarm: str
     zenoh: ZenohOptions
-    dataset: str
+    dataset: str | None  # None: a flying drone (its `brain` is given to run_agent)
     max_plans: int | None = None
     incarnation: int = 0  # 0: derived from the clock at start, so a restart is always newer
     epos_timeout_s: float = 1.0
     sync_resend_s: float = 0.5
+    flight: FlightTimeouts = FlightTimeouts()
 
 
 class ZenohDriver:
@@ -100,9 +106,28 @@ def _liveliness_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
     return callback
 
 
-async def run_agent(opts: AgentOptions, data: AgentData | None = None) -> int:
+def _sense_via(session, key: str, timeout_s: float):
+    """The world's answer to one flight: a get on world/sense, run on a worker thread (a get
+    blocks until its replies are in; the loop must go on serving EPOS meanwhile)."""
+
+    def query(payload: bytes) -> bytes | None:
+        for reply in session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                return bytes(reply.ok.payload.to_bytes())
+        return None
+
+    async def sense(payload: bytes) -> bytes | None:
+        return await asyncio.to_thread(query, payload)
+
+    return sense
+
+
+async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: DroneBrain | None = None) -> int:
+    """Serve as an EPOS agent of a plan dataset or, with a `brain`, as a flying drone."""
     log = get_logger("dorl.agent").bind(agent=opts.agent, swarm=opts.swarm)
     keys = Keys(opts.swarm)
+    if brain is not None:
+        data = data or AgentData(opts.agent, None, None, tuple(range(brain.U)))
     data = data or AgentData.from_dataset(opts.dataset, opts.agent, opts.max_plans)
     incarnation = opts.incarnation or time.time_ns() // 1000
     loop = asyncio.get_running_loop()
@@ -118,7 +143,12 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None) -> int:
             sync_resend_s=opts.sync_resend_s,
         )
         declared = []
+        flight = None
+        if brain is not None:
+            flight = FlightLoop(brain, rt, _sense_via(session, keys.world_sense, opts.flight.sense_s), opts.flight)
         try:
+            if flight is not None:
+                declared.append(session.declare_subscriber(keys.world_episode, _bridge(loop, queue, "world")))
             declared.append(session.declare_subscriber(keys.epos_inbox(rt.name), _bridge(loop, queue, "epos")))
             declared.append(session.declare_subscriber(keys.ctl, _bridge(loop, queue, "ctl")))
             declared.append(session.declare_subscriber(keys.share_all, _bridge(loop, queue, "share")))
@@ -126,9 +156,17 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None) -> int:
             declared.append(session.liveliness().declare_token(keys.alive(rt.name, incarnation)))
             declared.append(session.liveliness().declare_subscriber(
                 keys.alive_all, _liveliness_bridge(loop, queue), history=True))
-            log.info("agent up", incarnation=incarnation, plans=len(data.plans), dim=data.plans.dim)
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(_consume(rt, queue, log))
+            if brain is not None:
+                log.info("drone up", incarnation=incarnation, method=brain.method)
+            else:
+                log.info("agent up", incarnation=incarnation, plans=len(data.plans), dim=data.plans.dim)
+            flying = asyncio.create_task(_fly(flight, log)) if flight is not None else None
+            try:
+                await _consume(rt, queue, log, flight)
+            finally:
+                if flying is not None:
+                    flying.cancel()
+                    await asyncio.gather(flying, return_exceptions=True)
         finally:
             driver.cancel_all()
             for d in reversed(declared):
@@ -140,14 +178,32 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None) -> int:
     return 0
 
 
-async def _consume(rt: AgentRuntime, queue: asyncio.Queue, log) -> None:
+async def _fly(flight: FlightLoop, log) -> None:
+    """The flight loop; a bug in one episode is logged and the drone waits for the next."""
+    while True:
+        try:
+            await flight.run()
+            return
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            flight.rt.meter.reject("internal-error")
+            log.exception("flight loop failed; waiting for the next episode")
+            flight.rt.report({"ev": "flight-error", "episode": flight.brain.episode.episode
+                              if flight.brain.episode is not None else -1})
+
+
+async def _consume(rt: AgentRuntime, queue: asyncio.Queue, log, flight: FlightLoop | None = None) -> None:
     while not rt.stop_requested:
         item = await queue.get()
         if item is _STOP:
             return
         try:
             kind = item[0]
-            if kind == "alive":
+            if kind == "world" and flight is not None:
+                rt.meter.received(item[1], len(item[2]))
+                flight.on_episode_payload(item[2])
+            elif kind == "alive":
                 rt.on_liveliness(item[1], item[2])
             elif kind == "timer":
                 rt.on_timer(item[1])

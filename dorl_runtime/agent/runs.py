@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from dorl_runtime.agent.envelope import Kind
 from dorl_runtime.agent.membership import View
 from dorl_runtime.epos import wire
@@ -20,6 +22,7 @@ from dorl_runtime.epos.costs import global_cost, local_cost_sum
 from dorl_runtime.epos.messages import (
     CancelTimer, Finished, GlobalResponse, PlanSelected, Rejected, Send, SetTimer, Stalled, Start, Up,
 )
+from dorl_runtime.epos.plans import PlanSet
 from dorl_runtime.epos.problem import EposConfig
 
 if TYPE_CHECKING:
@@ -43,6 +46,7 @@ class RunState:
     detect_wall: float | None = None
     warm: bool = True  # repairs keep the survivors' selections (MembershipChanged.warm)
     redone: int = 0  # iterations some survivor had started and now does again
+    goal: np.ndarray | None = None  # the run's goal (the dataset's, or a flying drone's target)
 
 
 class TreeRuns:
@@ -52,20 +56,22 @@ class TreeRuns:
         self.rt = runtime
 
     def new_state(self, run: int, config: EposConfig, members: tuple[int, ...], *,
-                  all_sparse: bool | None, warm: bool) -> RunState:
+                  all_sparse: bool | None, warm: bool, plans: PlanSet, goal) -> RunState:
         rt = self.rt
         ids = rt.data.dataset_ids if rt.id in rt.data.dataset_ids else (rt.id,)
         # `all_sparse` is agreed for the run so that every agent decides with one cost model.
         core = EposAgent.for_agent(
-            rt.id, rt.data.plans, config=config, goal=rt.data.goal, ids=ids, members=members,
+            rt.id, plans, config=config, goal=goal, ids=ids, members=members,
             all_sparse=all_sparse, run=run, epoch=0,
         )
         rt.meter.reset()
-        return RunState(run, config, members, View(run, 0, members), core, rt.clock(), warm=warm)
+        return RunState(run, config, members, View(run, 0, members), core, rt.clock(), warm=warm, goal=goal)
 
     def begin(self, st: RunState) -> None:
         """Report the run as started and hand the core its Start (the runtime's state is `st`)."""
-        self.rt.report({"ev": "started", "run": st.run, "members": len(st.start_members), "digest": st.view.digest})
+        if self.rt.run_reports:
+            self.rt.report({"ev": "started", "run": st.run, "members": len(st.start_members),
+                            "digest": st.view.digest})
         self.apply(st, st.core.handle(Start(self.rt.clock())))
 
     def apply(self, st: RunState, effects) -> None:
@@ -98,7 +104,9 @@ class TreeRuns:
 
     def _report_iteration(self, st: RunState, g: GlobalResponse) -> None:
         rt = self.rt
-        gc = global_cost(st.config.global_cost, g.response, rt.data.goal)
+        if not rt.run_reports:
+            return
+        gc = global_cost(st.config.global_cost, g.response, st.goal)
         local, unfair = local_cost_sum(g.dsum, g.dsq, g.agents)
         rt.report({"ev": "iteration", "run": st.run, "epoch": st.view.epoch, "iteration": g.iteration,
                    "global_cost": float(gc), "local_cost": local, "unfairness": unfair,
@@ -117,4 +125,7 @@ class TreeRuns:
         }
         if st.core is not None and st.core.view.is_root:
             body["members"] = list(st.view.members)
-        rt.report(body)
+        if rt.run_reports:
+            rt.report(body)
+        if rt.on_run_finished is not None:
+            rt.on_run_finished(st, eff)

@@ -46,10 +46,13 @@ MAX_HELD = 512  # messages held for a future run or view before the oldest is dr
 
 @dataclass(frozen=True, slots=True)
 class AgentData:
-    """What one agent knows privately (its plans) and publicly (the goal, the dataset's ids)."""
+    """What one agent knows privately (its plans) and publicly (the goal, the dataset's ids).
+
+    A flying drone has no plans or goal of its own here: it brings new ones to every run
+    (`AgentRuntime.start_run(..., plans=, goal=)`); `dataset_ids` are then the swarm's drones."""
 
     agent: int
-    plans: PlanSet
+    plans: PlanSet | None
     goal: np.ndarray | None
     dataset_ids: tuple[int, ...]
 
@@ -102,6 +105,12 @@ class AgentRuntime:
         self._held: list[Envelope] = []
         self._timers: set = set()
         self.stop_requested = False
+        # Called with (RunState, Finished) when a tree run ends here: a flying drone's flight loop
+        # waits on its runs through it (agent/flight.py).
+        self.on_run_finished: Callable[[RunState, object], None] | None = None
+        # A flying drone runs two EPOS runs a period; the orchestrator then hears of its
+        # episodes (agent/flight.py), not of every run's start, iterations and end.
+        self.run_reports = True
         self.log = get_logger("dorl.agent").bind(agent=self.id)
         self._reject_logged: dict[str, int] = {}
 
@@ -240,15 +249,20 @@ class AgentRuntime:
             raise EnvelopeRejected("bad-body", f"unknown command {cmd[:20]!r}")
 
     def start_run(self, run: int, config: EposConfig, *, all_sparse: bool | None = None,
-                  warm: bool = True) -> None:
-        """Start tree run `run` over the agents alive now (this one included)."""
+                  warm: bool = True, plans: PlanSet | None = None, goal: np.ndarray | None = None) -> None:
+        """Start tree run `run` over the agents alive now (this one included), with the
+        dataset's plans and goal or, for a flying drone, this run's own."""
         self._refuse_old_run(run)
         self.a2a = None
         self.cancel_timers()
         members = tuple(int(m) for m in self.membership.members if m.isdigit())
         if self.id not in members:
             members = tuple(sorted(members + (self.id,)))
-        self.state = self.runs.new_state(run, config, members, all_sparse=all_sparse, warm=warm)
+        plans = plans if plans is not None else self.data.plans
+        if plans is None:
+            raise EnvelopeRejected("no-plans", f"run {run}: this agent has no plans of its own")
+        self.state = self.runs.new_state(run, config, members, all_sparse=all_sparse, warm=warm, plans=plans,
+                                         goal=goal if goal is not None else self.data.goal)
         self.runs.begin(self.state)
         self.replay()
 
@@ -306,8 +320,10 @@ class AgentRuntime:
         self._put(self.keys.report(self.name), env.encode())
 
     def _report_view(self) -> None:
-        self.report({"ev": "view", "members": len(self.membership), "digest": self.membership.digest,
-                     "sparse": self.data.plans.sparse})
+        body = {"ev": "view", "members": len(self.membership), "digest": self.membership.digest}
+        if self.data.plans is not None:
+            body["sparse"] = self.data.plans.sparse
+        self.report(body)
 
     def reject(self, reason: str, detail: str = "") -> None:
         self.meter.reject(reason)

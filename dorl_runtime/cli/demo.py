@@ -55,7 +55,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # the testbed files, the world and the policies load numpy (~0.15 s) and more: paid by a run, not by --help
-    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+    from dorl_runtime.policy.numpy_policy import PolicyFileError
     from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
     from dorl_runtime.env.world import WorldError
     from dorl_runtime.methods.selectors import SelectorUnavailable

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     # the method registry (every method, numpy, the world model: ~0.8 s) and rich: paid by a run, not by --help
     from rich.console import Console
     from rich.table import Table
-    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+    from dorl_runtime.policy.numpy_policy import PolicyFileError
     from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
     from dorl_runtime.env.world import WorldError
     from dorl_runtime.logs import get_logger

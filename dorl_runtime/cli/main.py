@@ -24,12 +24,13 @@ from dorl_runtime.cli import (
     swarm,
     traffic,
     train,
+    world,
 )
 from dorl_runtime.cli.errors import UserError
 from dorl_runtime.cli.lazy import CommandParser
 
 # the order `dorl --help` lists the commands in
-COMMANDS = (demo, traffic, config_cmd, epos, router, agent, swarm, train, evaluate, experiment)
+COMMANDS = (demo, traffic, config_cmd, epos, router, agent, world, swarm, train, evaluate, experiment)
 
 
 def build_parser() -> argparse.ArgumentParser:

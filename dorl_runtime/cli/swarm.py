@@ -5,19 +5,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import signal
 import sys
 from pathlib import Path
 
 from dorl_runtime.cli.epos_options import add_epos_options, epos_config_from_args
 from dorl_runtime.cli.errors import UserError
+from dorl_runtime.cli.swarm_checks import check_log_dir, stop_on_signals
+from dorl_runtime.cli.swarm_fly import add_fly_parser
 
 EPOS_GROUP = "EPOS (as `dorl epos run`)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    sub.add_parser("swarm", help="Run a whole swarm on this machine: router, agents, runs, faults.",
+    sub.add_parser("swarm", help="Run a whole swarm on this machine: router, agents, runs, faults; or fly one.",
                    options=_add_options)
 
 
@@ -67,6 +67,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     add_zenoh_options(rn)
     add_epos_options(rn.add_argument_group(EPOS_GROUP))
     rn.set_defaults(func=run_remote)
+    add_fly_parser(ssub)
 
 
 def _agents_of(dataset: str, n: int | None) -> list[int]:
@@ -128,15 +129,6 @@ def _check_dataset(args: argparse.Namespace, dataset: str) -> None:
         raise UserError(f"--dataset {dataset}: {err.filename or ''}: {err.strerror}") from None
 
 
-def _check_log_dir(log_dir: str | None) -> None:
-    if log_dir is None:
-        return
-    if not Path(log_dir).is_dir():
-        raise UserError(f"--log-dir {log_dir}: no such folder (create it first)")
-    if not os.access(log_dir, os.W_OK | os.X_OK):
-        raise UserError(f"--log-dir {log_dir}: not writable")
-
-
 def _check_plan_runs(path: str, plan, runs: int) -> None:
     for f in plan.faults:
         if f.run >= runs:
@@ -171,7 +163,7 @@ def run_remote(args: argparse.Namespace) -> int:
         credentials=credentials, lease_ms=args.lease_ms,
         ready_timeout_s=args.ready_timeout, run_timeout_s=args.run_timeout, epos_timeout_s=args.epos_timeout,
     )
-    _stop_on_signals()
+    stop_on_signals()
     try:
         reports = asyncio.run(swarm_up(spec, args.runs))
     except SwarmError as err:
@@ -196,7 +188,7 @@ def run_up(args: argparse.Namespace) -> int:
     from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 
     _check_numbers(args)
-    _check_log_dir(args.log_dir)
+    check_log_dir(args.log_dir)
     dataset = dataset_from_scenario(args.scenario) if args.scenario else args.dataset
     agents = _agents_of(dataset, args.agents)
     for name in ("alpha", "beta"):
@@ -220,7 +212,7 @@ def run_up(args: argparse.Namespace) -> int:
         epos_timeout_s=args.epos_timeout, ready_timeout_s=args.ready_timeout, run_timeout_s=args.run_timeout,
         log_dir=args.log_dir, warm_repair=not args.cold_repair,
     )
-    _stop_on_signals()
+    stop_on_signals()
     try:
         reports = asyncio.run(swarm_up(spec, args.runs))
     except SwarmError as err:
@@ -231,14 +223,3 @@ def run_up(args: argparse.Namespace) -> int:
     else:
         render_text(reports, spec, sys.stdout)
     return 0 if all(r.completed for r in reports) else 1
-
-
-def _stop_on_signals() -> None:
-    # Ctrl-C and SIGTERM both stop the swarm cleanly, even when this process was started
-    # with SIGINT ignored (a background job of a non-interactive shell inherits that).
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, _terminate)
-
-
-def _terminate(signum, frame):
-    raise KeyboardInterrupt

@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
 
     # torch: ~2 s of import, paid only when training (not by --help or --show-learner); the method
     # registry, testbeds and worlds (numpy, the world model: ~0.8 s) with it
-    from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+    from dorl_runtime.policy.numpy_policy import PolicyFileError
     from dorl_runtime.coordinator.trainer import CHECKPOINT_FILE, CheckpointError, convergence_episode
     from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
     from dorl_runtime.env.vecenv import WorkerError

@@ -12,18 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from dorl_runtime.coordinator.numpy_policy import NumpyPolicy
-from dorl_runtime.env.episodes import EpisodeResult, summarise
-from dorl_runtime.env.metrics import METRIC_NAMES
+from dorl_runtime.policy.numpy_policy import NumpyPolicy
+from dorl_runtime.env.episodes import EpisodeResult, summarise, summarise_means
 from dorl_runtime.env.vecenv import TimeslotVecEnv, WorldVecEnv
-
-
-def summarise_metrics(per_episode: list[dict[str, float]]) -> dict[str, dict[str, float]]:
-    """Mean and population std over episodes of each metric's episode mean (as env.episodes)."""
-    return {
-        m: {"mean": float(np.mean([e[m] for e in per_episode])), "std": float(np.std([e[m] for e in per_episode]))}
-        for m in METRIC_NAMES
-    }
 
 
 class PolicyEvaluator:
@@ -55,7 +46,7 @@ class PolicyEvaluator:
         return out
 
     def __call__(self, policy: NumpyPolicy) -> dict[str, dict[str, float]]:
-        return summarise_metrics(self.run(policy))
+        return summarise_means(self.run(policy))
 
     def close(self) -> None:
         self.env.close()

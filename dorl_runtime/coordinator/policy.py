@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dorl_runtime.coordinator.numpy_policy import NumpyPolicy
+from dorl_runtime.policy.numpy_policy import NumpyPolicy
 
 NORM_EPS = 1e-5
 

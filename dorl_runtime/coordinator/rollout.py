@@ -1,5 +1,13 @@
 """Collecting experience: one batched policy call per step over a `VecMultiAgentEnv`
-(`dorl_runtime.env.vecenv`), into a time-major `Rollout`."""
+(`dorl_runtime.env.vecenv`), into a time-major `Rollout`.
+
+The actions are those the drones themselves would take: the current actor exported to the numpy
+policy a drone ships (`NumpyPolicy`, row-independent), drone u of episode e sampling at step t
+with its own uniform `env.streams.action_uniform(seed_e, u, t)` (`action_uniforms` draws them
+all at once). So a swarm of drone processes, each knowing only its id and the episode seed,
+picks exactly the actions of `dorl train`. The torch actor runs alongside for what PPO needs of
+it: hidden states and log π_old of those actions.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +19,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from dorl_runtime.coordinator.numpy_policy import sample_actions, softmax
+from dorl_runtime.policy.numpy_policy import NumpyPolicy
+from dorl_runtime.coordinator.policy import export_policy
+from dorl_runtime.env.streams import action_uniforms
 from dorl_runtime.env.vecenv import VecMultiAgentEnv
 
 
@@ -48,39 +58,49 @@ class Rollout:
         return self.rewards.sum(0).mean(-1)
 
 
+def policy_actions(
+    policy: NumpyPolicy, obs: np.ndarray, state: np.ndarray, uniforms: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(E, U) actions of the numpy policy on (E, U, D) observations, sampled with the (E, U)
+    uniforms (the most likely action with None), and the next state."""
+    E, U, _ = obs.shape
+    ids = np.tile(np.arange(U), E) if policy.agent_ids else None
+    flat = None if uniforms is None else uniforms.reshape(E * U)
+    actions, _, state = policy.act(obs.reshape(E * U, -1), state, ids=ids, uniforms=flat)
+    return actions.reshape(E, U), state
+
+
 @torch.no_grad()
 def collect(
     env: VecMultiAgentEnv,
     actor: torch.nn.Module,
     critic: torch.nn.Module | None,
     seeds: Sequence[int],
-    rng: np.random.Generator | None,
+    sample: bool,
     timings: dict[str, float] | None = None,
 ) -> Rollout:
-    """Run one episode in each of len(seeds) envs with the current actor (sampling with `rng`,
-    or the most likely action when rng is None) and record everything PPO needs."""
+    """Run one episode in each of len(seeds) envs with the current actor (sampling each drone's
+    action from its own stream, or the most likely action when not `sample`) and record
+    everything PPO needs."""
     t_policy = 0.0
     t_env = 0.0
     t0 = time.perf_counter()
     obs = env.reset(seeds)
     t_env += time.perf_counter() - t0
     E, U = obs.shape[0], env.n_agents
+    policy = export_policy(actor)
+    state = policy.initial_state(E * U)
     ha = actor.initial_state(E * U)
     hc = critic.initial_state(E * U) if critic is not None else None
     rec: dict[str, list] = {k: [] for k in ("obs", "actions", "logp", "values", "rewards", "dones", "ah", "ch", "valid")}
     episodes: list[dict[str, Any]] = [{} for _ in range(E)]
     for t in range(env.horizon):
         t0 = time.perf_counter()
+        actions, state = policy_actions(policy, obs, state, action_uniforms(seeds, U, t) if sample else None)
         x = torch.from_numpy(obs)[None]
         rec["ah"].append(ha.numpy())
         logits, ha = actor(x, ha)
-        logits = logits[0]
-        logp_all = torch.log_softmax(logits, dim=-1).numpy()
-        probs = softmax(logits.numpy())
-        if rng is None:
-            actions = probs.argmax(-1).astype(np.int64)
-        else:
-            actions = sample_actions(probs, rng.random((E, U)))
+        logp_all = torch.log_softmax(logits[0], dim=-1).numpy()
         if critic is not None:
             rec["ch"].append(hc.numpy())
             v, hc = critic(x, hc)

@@ -32,7 +32,7 @@ import torch
 from dorl_runtime.atomic import atomic_write
 from dorl_runtime.coordinator.learner import PPOLearner
 from dorl_runtime.coordinator.learner_config import LearnerConfig
-from dorl_runtime.coordinator.numpy_policy import NumpyPolicy
+from dorl_runtime.policy.numpy_policy import NumpyPolicy
 from dorl_runtime.coordinator.policy import export_policy
 from dorl_runtime.coordinator.rollout import collect
 from dorl_runtime.env.metrics import METRIC_NAMES
@@ -289,8 +289,7 @@ class Trainer:
         seeds = [episode_seed(cfg.seed, episode + i) for i in range(n)]
         t0 = time.perf_counter()
         critic = None if self.learner.critic_after_rollout() else self.learner.critic
-        ro = collect(self.env, self.learner.actor, critic, seeds, np.random.default_rng([cfg.seed, update, 1]),
-                     self.timings)
+        ro = collect(self.env, self.learner.actor, critic, seeds, sample=True, timings=self.timings)
         return ro, time.perf_counter() - t0
 
     def iterate(self) -> dict[str, Any]:

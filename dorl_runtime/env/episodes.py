@@ -33,13 +33,12 @@ def run_episode(world: World, method: str, seed: int, policy: Callable | None = 
     direction per drone, plans chosen by the world's selector); 'policy' (directions from
     `policy(observations) -> actions`)."""
     world.reset(seed=seed)
-    rng = np.random.default_rng([seed, 0xD1])
     outcomes = []
     while not world.done:
         if method == "greedy":
             outcomes.append(world.execute(greedy_execution(world)))
         elif method == "random-directions":
-            outcomes.append(world.step(random_directions(world, rng)))
+            outcomes.append(world.step(random_directions(world, seed, world.t)))
         elif method == "policy" and policy is not None:
             outcomes.append(world.step(policy(world.observations())))
         else:
@@ -49,7 +48,13 @@ def run_episode(world: World, method: str, seed: int, policy: Callable | None = 
 
 def summarise(results: list[EpisodeResult]) -> dict[str, dict[str, float]]:
     """Mean and std over seeds of each metric's episode mean."""
-    per_seed = [r.mean_metrics() for r in results]
+    return summarise_means([r.mean_metrics() for r in results])
+
+
+def summarise_means(per_seed: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Mean and (population) std over episodes of each metric's episode mean, from the means
+    alone: what `dorl evaluate`, the trainer's evaluations and `dorl swarm fly` (whose means come
+    from the world service) all print."""
     return {
         name: {
             "mean": float(np.mean([m[name] for m in per_seed])),

@@ -1,11 +1,15 @@
 """The period-level world: drones, stations, the true V, prediction, target, plans and metrics.
 
 One `World` runs an episode of T consecutive periods of a testbed split. Each period:
-plans are generated for every drone from its station, the drones' plans are chosen (by a
-`PlanSelector` within each drone's direction group, or handed in whole by a baseline), then
-executed against the true V: metrics use V, rewards use the prediction V̂ (drones do not know
-the truth), the prediction and the target are updated from what was sensed, and the drones
+every drone generates the plans of its chosen direction group from its station, the drones'
+plans are chosen (by a `PlanSelector` within those groups, or handed in whole by a baseline),
+then executed against the true V: metrics use V, rewards use the prediction V̂ (drones do not
+know the truth), the prediction and the target are updated from what was sensed, and the drones
 land at their plans' destination stations and recharge.
+
+Randomness: the episode's start period comes from `np.random.default_rng(seed)`; everything else
+from per-drone streams (`env.streams`) keyed by the episode seed and the period index, so a drone
+process that knows its id, the seed and the period reproduces its plans and the EPOS run seed.
 """
 
 from __future__ import annotations
@@ -19,11 +23,12 @@ from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.energy import PowerModel
 from dorl_runtime.env.grid import N_ACTIONS, Grid
 from dorl_runtime.env.metrics import PeriodMetrics, drone_rewards, energy_per_station, period_metrics
+from dorl_runtime.env.observation import observation_dim, observations
 from dorl_runtime.env.plan_generation import PlanBook, PlanGenerator
 from dorl_runtime.env.prediction import Predictor, fit_ols, threshold, update_target
 from dorl_runtime.env.selection import PlanSelector, SelectionResult
+from dorl_runtime.env.streams import epos_seed
 
-PERIODS_PER_DAY = 48  # 30-minute periods
 PREDICTION_LAGS = 3
 
 
@@ -80,8 +85,8 @@ class World:
         random_destinations: bool = False,
         generate_plans: bool = True,
     ) -> None:
-        """generate_plans=False: no plan book (the MAPPO timeslot world flies its own
-        trajectories through `execute`); `step` then needs one and refuses."""
+        """generate_plans=False: this world never generates plans (the MAPPO timeslot world
+        flies its own trajectories through `execute`); `step` and `plans` refuse."""
         values = np.asarray(values)
         if values.ndim != 3:
             raise WorldError(f"testbed values must be periods × cells × slots, got shape {values.shape}")
@@ -99,7 +104,7 @@ class World:
         self.selector = selector
         self.random_destinations = random_destinations
         self.generate_plans = generate_plans
-        self.book = None
+        self.book: PlanBook | None = None  # the plans of the last step (for inspection and figures)
         lo, hi = split_bounds(T_all, cfg.train_fraction, "train")
         self.coef = fit_ols(values[lo:hi], PREDICTION_LAGS)
         self.lo, self.hi = split_bounds(T_all, cfg.train_fraction, cfg.split)
@@ -109,14 +114,18 @@ class World:
                 f"fewer than periods={cfg.periods}"
             )
         self.U, self.M, self.N, self.S = cfg.drones, cfg.stations, N, S
-        self.rng = np.random.default_rng(cfg.seed)
+        self.seed = cfg.seed
 
     # -- episode -----------------------------------------------------------------------------
 
     def reset(self, seed: int | None = None, start: int | None = None) -> None:
-        self.rng = np.random.default_rng(self.cfg.seed if seed is None else seed)
+        """Start the episode seeded `seed` (None: the scenario's seed), at period `start` (None:
+        drawn from the seed, uniformly over the split)."""
+        self.seed = self.cfg.seed if seed is None else int(seed)
         last_start = self.hi - self.cfg.periods
-        self.start = int(self.rng.integers(self.lo, last_start + 1)) if start is None else int(start)
+        if start is None:
+            start = int(np.random.default_rng(self.seed).integers(self.lo, last_start + 1))
+        self.start = int(start)
         if not self.lo <= self.start <= last_start:
             raise WorldError(f"start period {self.start} outside [{self.lo}, {last_start}]")
         self.t = 0
@@ -127,11 +136,7 @@ class World:
         self.last_own = np.zeros((self.U, self.N))
         self.last_aggregate = np.zeros(self.N)
         self.battery_left = np.ones(self.U)
-        self._next_book()
-
-    def _next_book(self) -> None:
-        if self.generate_plans:
-            self.book = self.generator.generate(self.stations, self.rng, self.random_destinations)
+        self.book = None
 
     @property
     def period(self) -> int:
@@ -145,19 +150,39 @@ class World:
     def prediction(self) -> np.ndarray:
         return self.predictor.current
 
+    def plans(self, actions: Sequence[int]) -> PlanBook:
+        """The plans the drones generate this period when they choose `actions`: drone u the
+        group of actions[u] from its station, from its own stream (`PlanGenerator.period_plans`).
+        Pure: asking changes nothing, and `step(actions)` flies one plan of this very book."""
+        acts = self._check_actions(actions)
+        if not self.generate_plans:
+            raise WorldError("this world generates no plans (generate_plans=False); fly plans with execute()")
+        return self.generator.period_plans(
+            self.seed, self.t, self.stations, acts, random_destinations=self.random_destinations
+        )
+
     def step(self, actions: Sequence[int]) -> PeriodOutcome:
-        """Each drone flies one plan of its chosen direction group, chosen by the selector."""
+        """Each drone flies one plan of its chosen direction group, chosen by the selector with
+        the period's EPOS seed (`streams.epos_seed`)."""
+        acts = self._check_actions(actions)
+        if self.selector is None:
+            raise WorldError("this world has no plan selector; pass one, or use execute()")
+        if self.done:
+            raise WorldError("the episode is over; call reset()")
+        book = self.plans(acts)
+        cands = book.candidate_groups(acts)
+        result: SelectionResult = self.selector.select(
+            cands, self.target.ravel().astype(np.float64), seed=epos_seed(self.seed, self.t)
+        )
+        ids = [book.index(u, int(a), int(l)) for u, (a, l) in enumerate(zip(acts, result.indices))]
+        self.book = book
+        return self.execute(Execution.from_book(book, ids), actions=acts, selection=dict(result.info))
+
+    def _check_actions(self, actions: Sequence[int]) -> np.ndarray:
         acts = np.asarray(actions, dtype=np.int64)
         if acts.shape != (self.U,) or acts.min(initial=0) < 0 or acts.max(initial=0) >= N_ACTIONS:
             raise ValueError(f"need one direction in 0..{N_ACTIONS - 1} per drone ({self.U}), got {actions!r}")
-        if self.selector is None or self.book is None:
-            raise WorldError("this world has no plan selector or no plans; pass one, or use execute()")
-        cands = self.book.candidate_groups(acts)
-        result: SelectionResult = self.selector.select(
-            cands, self.target.ravel().astype(np.float64), seed=int(self.rng.integers(2**31))
-        )
-        ids = [self.book.index(u, int(a), int(l)) for u, (a, l) in enumerate(zip(acts, result.indices))]
-        return self.execute(Execution.from_book(self.book, ids), actions=acts, selection=dict(result.info))
+        return acts
 
     def execute(
         self, plans: Execution, actions: np.ndarray | None = None, selection: dict | None = None
@@ -196,31 +221,16 @@ class World:
         self.last_aggregate = own.sum(0)
         self.battery_left = 1.0 - energy
         self.t += 1
-        if not self.done:
-            self._next_book()
         return outcome
 
     # -- observations (SPEC §4) --------------------------------------------------------------
 
     @property
     def obs_dim(self) -> int:
-        return self.M + 1 + 3 * self.N + 2
+        return observation_dim(self.M, self.N)
 
     def observations(self) -> np.ndarray:
-        """(U, obs_dim) float32: station one-hot, battery left, own last plan and the others'
-        aggregate (per-cell minutes / S), predicted requirement per cell (/ its max), time of day."""
-        U, N, S = self.U, self.N, self.S
-        onehot = np.zeros((U, self.M))
-        onehot[np.arange(U), self.stations] = 1.0
-        own = self.last_own / S
-        others = (self.last_aggregate[None, :] - self.last_own) / S
-        need = self.predictor.current.sum(1)
-        need = need / need.max() if need.max() > 0 else need
-        phase = 2.0 * np.pi * (self.period % PERIODS_PER_DAY) / PERIODS_PER_DAY
-        tod = np.array([np.sin(phase), np.cos(phase)])
-        obs = np.concatenate(
-            [onehot, self.battery_left[:, None], own, others, np.broadcast_to(need, (U, N)),
-             np.broadcast_to(tod, (U, 2))],
-            axis=1,
-        )
-        return obs.astype(np.float32)
+        """(U, obs_dim) float32, one row per drone (`env.observation.observations`; a drone
+        process computes its own row with the same function)."""
+        return observations(self.stations, self.battery_left, self.last_own, self.last_aggregate,
+                            self.predictor.current, self.period, self.M, self.S)

@@ -25,7 +25,7 @@ from typing import Any
 
 from dorl_runtime.config import build_config
 from dorl_runtime.coordinator.learner_config import build_learner_config
-from dorl_runtime.coordinator.numpy_policy import NumpyPolicy, PolicyFileError
+from dorl_runtime.policy.numpy_policy import NumpyPolicy, PolicyFileError
 from dorl_runtime.env.timeslot import TimeslotWorld
 from dorl_runtime.env.traffic.testbed import load_testbed
 from dorl_runtime.env.world import World

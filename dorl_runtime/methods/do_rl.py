@@ -11,7 +11,7 @@ import numpy as np
 
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.coordinator.learner_config import LearnerConfig
-from dorl_runtime.coordinator.numpy_policy import NumpyPolicy, PolicyRunner
+from dorl_runtime.policy.numpy_policy import NumpyPolicy, PolicyRunner
 from dorl_runtime.env.episodes import EpisodeResult, run_episode
 from dorl_runtime.env.world import World
 from dorl_runtime.logs import get_logger

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from dorl_runtime.config import ScenarioConfig
-from dorl_runtime.coordinator.numpy_policy import PolicyFileError
+from dorl_runtime.policy.numpy_policy import PolicyFileError
 
 SHIPPED_CHECKPOINTS = "checkpoints"
 

@@ -11,7 +11,7 @@ import numpy as np
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.coordinator.evaluators import run_timeslot_policy
 from dorl_runtime.coordinator.learner_config import LearnerConfig
-from dorl_runtime.coordinator.numpy_policy import NumpyPolicy
+from dorl_runtime.policy.numpy_policy import NumpyPolicy
 from dorl_runtime.env.episodes import EpisodeResult
 from dorl_runtime.env.vecenv import TimeslotVecEnv
 from dorl_runtime.methods.evaluation import EvalRequest, MethodError, resolve_policy_path

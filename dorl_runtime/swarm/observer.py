@@ -17,6 +17,7 @@ from dorl_runtime.agent.commands import CTL_SENDER
 from dorl_runtime.agent.envelope import Envelope, EnvelopeRejected, Kind, open_envelope, pack_map, unpack_map
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.membership import digest
+from dorl_runtime.agent.world_protocol import WORLD_SENDER, WorldCommand
 from dorl_runtime.agent.zconf import Credentials, ZenohOptions, open_session
 from dorl_runtime.logs import get_logger
 from dorl_runtime.swarm.spec import SwarmError
@@ -66,6 +67,7 @@ class SwarmObserver:
                 pass
 
         self._subs.append(self.session.declare_subscriber(self.keys.report_all, on_report))
+        self._subs.append(self.session.declare_subscriber(self.keys.world_report, on_report))
         self._pump = asyncio.create_task(self._pump_reports())
 
     # --- reports --------------------------------------------------------------------------------
@@ -86,6 +88,14 @@ class SwarmObserver:
                 env = open_envelope(payload, self.keys.swarm)
                 if env.kind is not Kind.REPORT:
                     raise EnvelopeRejected("bad-kind", env.kind.name)
+                if key == self.keys.world_report:
+                    if env.sender != WORLD_SENDER:
+                        raise EnvelopeRejected("bad-sender", f"{env.sender[:20]} on world/report")
+                    body = unpack_map(env.body, {"ev": str})
+                    body["world"] = True  # listeners tell the world's reports from the agents' by it
+                    for q in self._listeners:
+                        q.put_nowait(body)
+                    continue
                 body = unpack_map(env.body, {"ev": str, "agent": int})
             except EnvelopeRejected as rej:
                 log.warning("report rejected", key=key, reason=rej.reason)
@@ -158,6 +168,22 @@ class SwarmObserver:
     def ctl(self, body: dict, run: int = -1) -> None:
         env = Envelope(self.keys.swarm, Kind.CTL, CTL_SENDER, 0, run, 0, "", -1, pack_map(body))
         self.session.put(self.keys.ctl, env.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def world_ctl(self, command: WorldCommand) -> None:
+        """A command to the world service of a flying swarm (start an episode, stop)."""
+        env = Envelope(self.keys.swarm, Kind.CTL, CTL_SENDER, 0, command.episode, 0, "", -1, command.to_body())
+        self.session.put(self.keys.world_ctl, env.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+
+    async def wait_world(self, timeout: float, exited: Callable[[], list[str]]) -> None:
+        """Until the world service's liveliness token is seen (it declares it last, once it serves)."""
+        deadline = time.monotonic() + timeout
+
+        def alive() -> bool:
+            return any(r.ok is not None for r in self.session.liveliness().get(self.keys.world_alive_all, timeout=1.0))
+
+        while not await asyncio.to_thread(alive):
+            if time.monotonic() > deadline:
+                raise SwarmError(f"the world service did not come up within {timeout:.0f}s; exited: {exited()[:10]}")
 
     # --- close ----------------------------------------------------------------------------------
 

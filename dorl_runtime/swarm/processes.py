@@ -206,14 +206,26 @@ class SwarmProcesses:
         # The lean entry point: same options as `dorl agent`, without the rest of the CLI.
         argv = [
             sys.executable, "-m", "dorl_runtime.agent", "--id", str(agent), "--swarm", spec.swarm, "--connect", endpoint,
-            "--dataset", str(spec.dataset), "--lease-ms", str(spec.lease_ms),
-            "--epos-timeout", str(spec.epos_timeout_s),
+            "--lease-ms", str(spec.lease_ms), "--epos-timeout", str(spec.epos_timeout_s),
         ]
+        if spec.dataset is not None:
+            argv += ["--dataset", str(spec.dataset)]
         if spec.max_plans is not None:
             argv += ["--plans", str(spec.max_plans)]
         if spec.target is not None:
             argv += ["--target", str(spec.target)]
-        return argv
+        return argv + list(spec.agent_args)
+
+    def spawn_world(self, args: list[str]) -> Child:
+        """The world service of a flying swarm, beside the router (its namespace, when there is one):
+        the physics stand-in is no drone, and its links are not the drones' links."""
+        argv = dorl_command("world", "--swarm", self.spec.swarm, "--connect", f"tcp/127.0.0.1:{self.port}",
+                            "--lease-ms", str(self.spec.lease_ms), *args)
+        return self.children.spawn("world", argv, env=self._auth_env(),
+                                   netns=self.topology.router_ns if self.topology else None)
+
+    def world(self) -> Child | None:
+        return self.children.get("world")
 
     def _auth_env(self) -> dict:
         env = dict(os.environ)

@@ -17,7 +17,7 @@ class SwarmError(RuntimeError):
 
 @dataclass
 class SwarmSpec:
-    dataset: str
+    dataset: str | None  # None: the agents are flying drones (`agent_args` say how)
     agents: list[int]
     epos: EposConfig
     max_plans: int | None = None
@@ -36,6 +36,7 @@ class SwarmSpec:
     connect: str | None = None
     credentials: Credentials | None = None
     warm_repair: bool = True  # survivors keep their selections across a repair (else re-select)
+    agent_args: list[str] = field(default_factory=list)  # added to every agent's command line
 
     def __post_init__(self) -> None:
         # the CLI refuses these first, naming the option; here for whoever builds a spec in Python

@@ -5,6 +5,10 @@ logits, one step per period, its hidden state carried across the periods of an e
 learner exports it with `dorl_runtime.coordinator.policy.export_policy`; agents, `dorl evaluate`
 and the swarm load it with `NumpyPolicy.load`, so an agent process never imports torch.
 
+Every row of a batch is computed independently of the others (`_rowwise_matmul`), so a drone
+that runs its own (1, D) row gets bit for bit the logits and state of its row in the learner's
+batch of all drones: the swarm then samples exactly the actions `dorl train` samples.
+
 A policy file is one `.npz` (no pickles): the arrays under their torch state-dict names
 (`norm.weight`, `gru.weight_ih_l0`, …, `head.bias`) and `__meta__`, a JSON string describing the
 network, the observation it expects and how it was trained. It is written atomically.
@@ -51,8 +55,30 @@ def sample_actions(probs: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
     return np.minimum(idx, probs.shape[-1] - 1).astype(np.int64)
 
 
+def _rowwise_matmul(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """x @ w.T, each row of x its own (1, D) @ (D, K) product.
+
+    A BLAS matrix product splits its sums differently for different batch sizes (rows of
+    X @ W.T and row-by-row products differ by ~1e-13), which would make a drone's own row differ
+    from its row in a batch. As a stack of (1, D) rows, numpy's matmul makes the same BLAS call
+    for every row whatever the batch (without a Python loop), and its result does not depend on
+    where in memory the row or the weights lie (tests/test_streams.py checks both).
+    """
+    x = np.ascontiguousarray(x, dtype=np.float64)  # a strided row would take another BLAS path
+    return np.matmul(x[:, None, :], w.T)[:, 0, :]
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 0.5 * (1.0 + np.tanh(0.5 * x))  # overflow-free form of 1/(1+e^-x)
+    """1/(1+e^-x) from e^-|x| ≤ 1, so nothing overflows. Both gates use exp, not np.tanh: for
+    float64 numpy's exp is ~5× faster, and tanh was most of a forward pass. Both are within
+    ~2e-16 of the exact values."""
+    e = np.exp(-np.abs(x))
+    return np.where(x >= 0, 1.0, e) / (1.0 + e)
+
+
+def _tanh(x: np.ndarray) -> np.ndarray:
+    e = np.exp(-2.0 * np.abs(x))
+    return np.copysign((1.0 - e) / (1.0 + e), x)
 
 
 @dataclass(frozen=True)
@@ -131,6 +157,8 @@ class NumpyPolicy:
             ids = np.arange(len(x)) if ids is None else np.asarray(ids)
             x = np.concatenate([x, np.eye(self.agent_ids)[ids]], axis=1)
         if self.meta["feature_norm"]:
+            # per-row reductions over a contiguous row: the same sums for any batch size
+            x = np.ascontiguousarray(x)
             w = self._w  # type: ignore[attr-defined]
             mu = x.mean(1, keepdims=True)
             var = ((x - mu) ** 2).mean(1, keepdims=True)
@@ -148,16 +176,18 @@ class NumpyPolicy:
         H = int(self.meta["hidden"])
         new = np.empty_like(state, dtype=np.float64)
         for k in range(int(self.meta["layers"])):
-            h = state[k]
-            gi = x @ w[f"gru.weight_ih_l{k}"].T + w[f"gru.bias_ih_l{k}"]
-            gh = h @ w[f"gru.weight_hh_l{k}"].T + w[f"gru.bias_hh_l{k}"]
+            h = np.asarray(state[k], dtype=np.float64)
+            gi = _rowwise_matmul(x, w[f"gru.weight_ih_l{k}"]) + w[f"gru.bias_ih_l{k}"]
+            gh = _rowwise_matmul(h, w[f"gru.weight_hh_l{k}"]) + w[f"gru.bias_hh_l{k}"]
+            # elementwise from here on: + and × are exact whatever the memory layout, and exp
+            # always gets a fresh contiguous array, so a batch takes the same path as one row
             r = _sigmoid(gi[:, :H] + gh[:, :H])
             z = _sigmoid(gi[:, H : 2 * H] + gh[:, H : 2 * H])
-            n = np.tanh(gi[:, 2 * H :] + r * gh[:, 2 * H :])
+            n = _tanh(gi[:, 2 * H :] + r * gh[:, 2 * H :])
             h = (1.0 - z) * n + z * h
             new[k] = h
             x = h
-        return x @ w["head.weight"].T + w["head.bias"], new
+        return _rowwise_matmul(x, w["head.weight"]) + w["head.bias"], new
 
     def act(
         self,
@@ -165,14 +195,23 @@ class NumpyPolicy:
         state: np.ndarray,
         rng: np.random.Generator | None = None,
         ids: np.ndarray | None = None,
+        uniforms: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(actions, probabilities, next state): sampled with `rng`, the most likely action without."""
+        """(actions, probabilities, next state): sampled with `uniforms` (one per row, e.g. each
+        drone's `env.streams.action_uniform`) or with uniforms drawn from `rng`; the most likely
+        action with neither."""
+        if rng is not None and uniforms is not None:
+            raise ValueError("pass either rng or uniforms to sample actions, not both")
         logits, state = self.forward(obs, state, ids)
         probs = softmax(logits)
-        if rng is None:
+        if rng is not None:
+            uniforms = rng.random(len(probs))
+        if uniforms is None:
             actions = probs.argmax(-1).astype(np.int64)
         else:
-            actions = sample_actions(probs, rng.random(len(probs)))
+            if np.shape(uniforms) != (len(probs),):
+                raise ValueError(f"need one uniform per row ({len(probs)}), got shape {np.shape(uniforms)}")
+            actions = sample_actions(probs, uniforms)
         return actions, probs, state
 
     # -- files -------------------------------------------------------------------------------

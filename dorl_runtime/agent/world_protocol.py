@@ -1,0 +1,200 @@
+"""What drones and the world service say to each other, defined once for both sides.
+
+The world service (`dorl world`) stands in for physics in a simulated swarm: it holds the true
+traffic, starts episodes and answers each drone's sensors. A real swarm has no such service —
+its drones' cameras read the street. So these are the only messages in which a drone's own flight
+appears, and they go to the world alone (a Zenoh query is answered to the querier only); what
+drones tell one another is aggregates (EPOS responses, the observation round's sums).
+
+Every message is a msgpack map in an `Envelope` of kind `WORLD`; arrays travel as raw
+little-endian bytes with their dtype fixed here, never pickled.
+
+    EpisodeStart  world → all drones (put on world/episode)
+        episode, seed, start (absolute period), periods, drones (ids flying),
+        history (K×N×S float64: what the swarm knew of the K periods before `start`),
+        coef (N×(K+1) float64: the public prediction model), shape [K, N, S]
+    Flight        drone → world (the payload of a get on world/sense)
+        episode, t, origin, dest, cost (battery fraction), ones (int32 flat n·S+s), visits (int64)
+    Readings      world → that drone (the reply): episode, t, values (float64, one per `ones`)
+    WorldRefusal  world → that drone (the reply instead): episode, t, reason
+    WorldCommand  orchestrator → world (put on world/ctl): {"cmd": "episode", "episode", "seed"} | {"cmd": "stop"}
+
+`from_body` raises `EnvelopeRejected("bad-body", detail)` naming the field for anything that is
+not a well-formed message, so a receiver counts it and carries on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import msgpack
+import numpy as np
+
+from dorl_runtime.agent.envelope import EnvelopeRejected
+
+WORLD_SENDER = "world"  # the envelope sender of everything the world service sends
+MAX_CELL_MINUTES = 1 << 20  # N·S of the largest grid accepted (a 64×64 grid of 60 minutes is 245 760)
+
+
+def _unpack(body: bytes, what: str) -> dict:
+    try:
+        obj = msgpack.unpackb(body, raw=False, strict_map_key=False, max_bin_len=64 << 20)
+    except Exception as err:  # garbage raises many msgpack error types; all mean "not a message"
+        raise EnvelopeRejected("bad-body", f"{what}: {type(err).__name__}") from None
+    if not isinstance(obj, dict):
+        raise EnvelopeRejected("bad-body", f"{what}: not a map")
+    return obj
+
+
+def _int(obj: dict, name: str, what: str, lo: int = 0, hi: int = 2**63 - 1) -> int:
+    v = obj.get(name)
+    if type(v) is not int or not lo <= v <= hi:
+        raise EnvelopeRejected("bad-body", f"{what}.{name}={v!r:.30}")
+    return v
+
+
+def _float(obj: dict, name: str, what: str) -> float:
+    v = obj.get(name)
+    if type(v) not in (int, float) or not np.isfinite(v):
+        raise EnvelopeRejected("bad-body", f"{what}.{name}={v!r:.30}")
+    return float(v)
+
+
+def _array(obj: dict, name: str, what: str, dtype: str, count: int | None = None) -> np.ndarray:
+    raw = obj.get(name)
+    size = np.dtype(dtype).itemsize
+    if not isinstance(raw, bytes) or len(raw) % size:
+        raise EnvelopeRejected("bad-body", f"{what}.{name}: not {dtype} bytes")
+    arr = np.frombuffer(raw, dtype=dtype)
+    if count is not None and arr.size != count:
+        raise EnvelopeRejected("bad-body", f"{what}.{name}: {arr.size} values, expected {count}")
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        raise EnvelopeRejected("bad-body", f"{what}.{name}: NaN or infinite values")
+    return arr
+
+
+def _ints(obj: dict, name: str, what: str, limit: int = 4096) -> tuple[int, ...]:
+    v = obj.get(name)
+    if not isinstance(v, list) or len(v) > limit or not all(type(x) is int and x >= 0 for x in v):
+        raise EnvelopeRejected("bad-body", f"{what}.{name}: not a list of non-negative integers")
+    return tuple(v)
+
+
+def _pack(obj: dict) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeStart:
+    episode: int
+    seed: int
+    start: int
+    periods: int
+    drones: tuple[int, ...]
+    history: np.ndarray  # (K, N, S) float64
+    coef: np.ndarray  # (N, K + 1) float64
+
+    def to_body(self) -> bytes:
+        K, N, S = self.history.shape
+        return _pack({
+            "episode": self.episode, "seed": self.seed, "start": self.start, "periods": self.periods,
+            "drones": list(self.drones), "shape": [K, N, S],
+            "history": np.ascontiguousarray(self.history, dtype="<f8").tobytes(),
+            "coef": np.ascontiguousarray(self.coef, dtype="<f8").tobytes(),
+        })
+
+    @classmethod
+    def from_body(cls, body: bytes) -> EpisodeStart:
+        w = "episode-start"
+        obj = _unpack(body, w)
+        shape = obj.get("shape")
+        if (not isinstance(shape, list) or len(shape) != 3 or not all(type(x) is int and x > 0 for x in shape)
+                or shape[0] > 64 or shape[1] * shape[2] > MAX_CELL_MINUTES):
+            raise EnvelopeRejected("bad-body", f"{w}.shape={shape!r:.40}")
+        K, N, S = shape
+        return cls(
+            episode=_int(obj, "episode", w), seed=_int(obj, "seed", w), start=_int(obj, "start", w),
+            periods=_int(obj, "periods", w, 1, 10_000), drones=_ints(obj, "drones", w),
+            history=_array(obj, "history", w, "<f8", K * N * S).reshape(K, N, S),
+            coef=_array(obj, "coef", w, "<f8", N * (K + 1)).reshape(N, K + 1),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Flight:
+    """One drone's flight of period t: what its sensors will read and what the world records."""
+
+    episode: int
+    t: int
+    origin: int
+    dest: int
+    cost: float
+    ones: np.ndarray  # int32 flat indices n·S + s of the cell-minutes sensed
+    visits: np.ndarray  # int64 cells visited, in order
+
+    def to_body(self) -> bytes:
+        return _pack({
+            "episode": self.episode, "t": self.t, "origin": self.origin, "dest": self.dest,
+            "cost": float(self.cost),
+            "ones": np.ascontiguousarray(self.ones, dtype="<i4").tobytes(),
+            "visits": np.ascontiguousarray(self.visits, dtype="<i8").tobytes(),
+        })
+
+    @classmethod
+    def from_body(cls, body: bytes) -> Flight:
+        w = "flight"
+        obj = _unpack(body, w)
+        ones = _array(obj, "ones", w, "<i4")
+        visits = _array(obj, "visits", w, "<i8")
+        if ones.size > MAX_CELL_MINUTES or visits.size > 4096:
+            raise EnvelopeRejected("bad-body", f"{w}: too many cell-minutes or visits")
+        return cls(
+            episode=_int(obj, "episode", w), t=_int(obj, "t", w), origin=_int(obj, "origin", w),
+            dest=_int(obj, "dest", w), cost=_float(obj, "cost", w), ones=ones, visits=visits,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Readings:
+    episode: int
+    t: int
+    values: np.ndarray  # float64, one per cell-minute of the flight, in its order
+
+    def to_body(self) -> bytes:
+        return _pack({"episode": self.episode, "t": self.t,
+                      "values": np.ascontiguousarray(self.values, dtype="<f8").tobytes()})
+
+    @classmethod
+    def from_body(cls, body: bytes) -> Readings:
+        w = "readings"
+        obj = _unpack(body, w)
+        if "reason" in obj:
+            raise EnvelopeRejected("world-refused", str(obj.get("reason"))[:120])
+        return cls(_int(obj, "episode", w), _int(obj, "t", w), _array(obj, "values", w, "<f8"))
+
+
+def refusal_body(episode: int, t: int, reason: str) -> bytes:
+    """The world's reply to a flight it does not accept (`Readings.from_body` raises it as
+    `EnvelopeRejected("world-refused", reason)`)."""
+    return _pack({"episode": episode, "t": t, "reason": reason[:200]})
+
+
+@dataclass(frozen=True)
+class WorldCommand:
+    cmd: str  # "episode" or "stop"
+    episode: int = 0
+    seed: int = 0
+
+    def to_body(self) -> bytes:
+        return _pack({"cmd": self.cmd, "episode": self.episode, "seed": self.seed})
+
+    @classmethod
+    def from_body(cls, body: bytes) -> WorldCommand:
+        w = "world-command"
+        obj = _unpack(body, w)
+        cmd = obj.get("cmd")
+        if cmd == "stop":
+            return cls("stop")
+        if cmd != "episode":
+            raise EnvelopeRejected("bad-body", f"{w}.cmd={cmd!r:.20}")
+        return cls("episode", _int(obj, "episode", w), _int(obj, "seed", w, 0, 2**32 - 1))

@@ -1,0 +1,360 @@
+"""The world service over Zenoh: one asyncio loop, one session, the `WorldCore` in between.
+
+    dorl/<swarm>/world/ctl      in:  WorldCommand from the orchestrator (envelope CTL from "ctl")
+    dorl/<swarm>/world/episode  out: EpisodeStart to every drone (envelope WORLD from "world")
+    dorl/<swarm>/world/sense    queryable: a drone's Flight in (envelope WORLD from its id), its
+                                Readings or a refusal back, to that drone only
+    dorl/<swarm>/world/report   out: {"ev": "episode-started" | "period" | "episode", ...} (REPORT)
+    dorl/<swarm>/world/alive/<incarnation>  liveliness token, declared last
+
+`WorldService` turns payloads into core calls and core results into puts, timers and replies; it
+holds no Zenoh object, so its tests drive it in memory. `run_world` is the driver. Zenoh calls
+back on its own threads: the callbacks copy the payload and hand it, with the query object to
+answer, to the loop (`call_soon_threadsafe`) and do nothing else. The loop answers each query
+inside `with query:`, which finalizes it (zenoh-python 1.x sends a query's final response only
+when the Query is dropped; a callback returning does not drop it), so a querier never waits out
+its timeout on a query that was answered.
+
+A period closes when every drone has flown, when a flight of the next period arrives, or
+`period_timeout_s` after its first flight. Every payload is handled on its own: a bad one is
+counted by reason (logged the first times, then sparsely), answered with a refusal if it was a
+query, and the loop goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import time
+from collections import Counter, defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from dorl_runtime.agent.commands import CTL_SENDER
+from dorl_runtime.agent.envelope import MAX_PAYLOAD, Envelope, EnvelopeRejected, Kind, open_envelope, pack_map
+from dorl_runtime.agent.keys import Keys
+from dorl_runtime.agent.process import ZenohDriver
+from dorl_runtime.agent.world_protocol import WORLD_SENDER, Flight, Readings, WorldCommand, refusal_body
+from dorl_runtime.agent.zconf import ZenohOptions, open_session
+from dorl_runtime.config import ScenarioConfig
+from dorl_runtime.env.world import WorldError
+from dorl_runtime.logs import get_logger
+from dorl_runtime.world.core import ClosedPeriod, WorldCore, WorldCoreError
+
+_STOP = object()
+COMM_KINDS = ("episode", "sense", "report", "ctl")
+MAX_DRONE_ID = 10**9  # a sender id longer than 9 digits is no drone of ours
+
+
+@dataclass(frozen=True, eq=False)
+class WorldOptions:
+    swarm: str
+    zenoh: ZenohOptions
+    cfg: ScenarioConfig  # its split is the one episodes fly: eval to fly, train to train
+    values: np.ndarray  # the testbed's V[t, n, s]
+    period_timeout_s: float = 10.0  # after a period's first flight, close it with whoever flew
+    incarnation: int = 0  # 0: from the clock at start, so a restarted world is always newer
+
+    def __post_init__(self) -> None:
+        if not self.period_timeout_s > 0:
+            raise ValueError(f"period_timeout_s={self.period_timeout_s}: must be above 0 seconds")
+
+
+class WorldMeter:
+    """Messages and payload bytes (envelope included) the world sent and received, by key kind."""
+
+    def __init__(self) -> None:
+        self.sent: dict[str, list[int]] = defaultdict(lambda: [0, 0])
+        self.received: dict[str, list[int]] = defaultdict(lambda: [0, 0])
+
+    def count(self, table: dict[str, list[int]], kind: str, nbytes: int) -> None:
+        row = table[kind]
+        row[0] += 1
+        row[1] += nbytes
+
+    def snapshot(self) -> dict:
+        return {"sent": {k: list(v) for k, v in self.sent.items()},
+                "received": {k: list(v) for k, v in self.received.items()}}
+
+
+class WorldService:
+    """Payloads in, core calls, puts/timers/replies out; no Zenoh, no clock."""
+
+    def __init__(
+        self, core: WorldCore, keys: Keys, incarnation: int, *, put: Callable[[str, bytes], None],
+        set_timer: Callable[[object, float], None], cancel_timer: Callable[[object], None],
+        period_timeout_s: float = 10.0,
+    ) -> None:
+        self.core, self.keys, self.incarnation = core, keys, incarnation
+        self._put, self._set_timer, self._cancel_timer = put, set_timer, cancel_timer
+        self.period_timeout_s = period_timeout_s
+        self.meter = WorldMeter()  # of the current episode (reset when one starts)
+        self.rejected: Counter[str] = Counter()  # payloads that were not messages, since start
+        self.stop_requested = False
+        self._timer: tuple | None = None  # ("period", episode, t) of the open period's timeout
+        self._reported: int | None = None  # the last episode whose report was sent
+        self.log = get_logger("dorl.world").bind(swarm=keys.swarm)
+
+    # --- inputs ---------------------------------------------------------------------------------
+
+    def on_ctl(self, payload: bytes) -> None:
+        """A sample on world/ctl; remote input never raises."""
+        nbytes = len(payload)
+        try:
+            env = open_envelope(payload, self.keys.swarm)
+            if env.kind is not Kind.CTL or env.sender != CTL_SENDER:
+                raise EnvelopeRejected("bad-sender", f"{env.kind.name} from {env.sender[:20]} on world/ctl")
+            cmd = WorldCommand.from_body(env.body)
+        except EnvelopeRejected as rej:
+            self.meter.count(self.meter.received, "ctl", nbytes)
+            self.reject(rej.reason, rej.detail)
+            return
+        if cmd.cmd == "stop":
+            self.meter.count(self.meter.received, "ctl", nbytes)
+            self.stop_requested = True
+            return
+        self._on_episode(cmd, nbytes)
+
+    def on_sense(self, payload: bytes) -> bytes:
+        """A query on world/sense: the reply payload (readings or a refusal); never raises for
+        anything the querier sent."""
+        self.meter.count(self.meter.received, "sense", len(payload))
+        try:
+            env = open_envelope(payload, self.keys.swarm)
+            if env.kind is not Kind.WORLD:
+                raise EnvelopeRejected("bad-kind", f"{env.kind.name} on world/sense")
+            if not env.sender.isdigit() or int(env.sender) >= MAX_DRONE_ID:
+                raise EnvelopeRejected("bad-sender", f"{env.sender[:20]!r} is not a drone id")
+            flight = Flight.from_body(env.body)
+        except EnvelopeRejected as rej:
+            self.reject(rej.reason, rej.detail)
+            return self._reply(-1, -1, refusal_body(-1, -1, f"{rej.reason}: {rej.detail}"))
+        got = self.core.on_flight(int(env.sender), flight)
+        # the reply first: the last flight's reply belongs to the episode the report then meters
+        if isinstance(got, Readings):
+            reply = self._reply(got.episode, got.t, got.to_body())
+        else:
+            reply = self._reply(flight.episode, flight.t, refusal_body(flight.episode, flight.t, got))
+        self._after_flights()
+        return reply
+
+    def on_timer(self, token) -> None:
+        if token != self._timer:
+            return  # a timeout of a period that has closed since
+        self._timer = None
+        _, episode, t = token
+        st = self.core.state
+        if (st.episode, st.t) == (episode, t) and not st.done:
+            self.core.close_period("timeout")
+            self._after_flights()
+
+    def internal_error_reply(self) -> bytes:
+        """What a querier gets when the world itself failed on its query (counted)."""
+        self.reject("internal-error")
+        return self._reply(-1, -1, refusal_body(-1, -1, "internal-error: the world failed on this flight"))
+
+    # --- episodes and periods -------------------------------------------------------------------
+
+    def _on_episode(self, cmd: WorldCommand, nbytes: int) -> None:
+        current = self.core.current_start
+        if current is not None and (cmd.episode, cmd.seed) == (current.episode, current.seed):
+            # the orchestrator asks again (a drone joined late, or a put was lost): same start again
+            self.meter.count(self.meter.received, "ctl", nbytes)
+            self._put_world(self.keys.world_episode, "episode", current.episode, current.to_body())
+            return
+        before = self.core.state
+        try:
+            start = self.core.start_episode(cmd.episode, cmd.seed)
+        except WorldCoreError as err:
+            self.meter.count(self.meter.received, "ctl", nbytes)
+            self.reject("stale-episode", str(err))
+            return
+        if before.episode is not None and not before.done:
+            self.log.warning("episode abandoned", episode=before.episode, t=before.t, by=cmd.episode)
+        self._cancel_period_timer()
+        self.meter = WorldMeter()
+        self.meter.count(self.meter.received, "ctl", nbytes)
+        self._put_world(self.keys.world_episode, "episode", start.episode, start.to_body())
+        self.report(start.episode, {
+            "ev": "episode-started", "episode": start.episode, "seed": start.seed, "start": start.start,
+            "periods": start.periods, "drones": len(start.drones),
+        })
+        self.log.info("episode started", episode=start.episode, seed=start.seed, start=start.start)
+
+    def _after_flights(self) -> None:
+        """Report the periods that closed, the episode if it is over, and keep the open period's
+        timeout running from its first flight."""
+        for closed in self.core.take_closed():
+            self._cancel_period_timer()
+            self._report_period(closed)
+        st = self.core.state
+        if st.done:
+            if st.episode is not None and st.episode != self._reported:
+                self._reported = st.episode
+                self._report_episode()
+            return
+        if st.flown and self._timer is None:
+            self._timer = ("period", st.episode, st.t)
+            self._set_timer(self._timer, self.period_timeout_s)
+
+    def _cancel_period_timer(self) -> None:
+        if self._timer is not None:
+            self._cancel_timer(self._timer)
+            self._timer = None
+
+    def _report_period(self, closed: ClosedPeriod) -> None:
+        if closed.missing:
+            self.log.info("period closed", episode=closed.episode, t=closed.t, reason=closed.reason,
+                          missing=len(closed.missing))
+        self.report(closed.episode, {"ev": "period", **closed.report()})
+
+    def _report_episode(self) -> None:
+        summary = self.core.summary()
+        self.report(summary["episode"], {"ev": "episode", **summary, "meter": self.meter.snapshot(),
+                                         "rejected": dict(self.rejected)})
+        self.log.info("episode over", episode=summary["episode"], overall=summary["metrics"]["overall"],
+                      missing=sum(len(m) for m in summary["missing"].values()))
+
+    # --- outputs --------------------------------------------------------------------------------
+
+    def _envelope(self, kind: Kind, run: int, iteration: int, body: bytes) -> bytes:
+        return Envelope(self.keys.swarm, kind, WORLD_SENDER, self.incarnation, run, 0, "", iteration, body).encode()
+
+    def _put_world(self, key: str, kind: str, run: int, body: bytes) -> None:
+        payload = self._envelope(Kind.WORLD, run, -1, body)
+        self.meter.count(self.meter.sent, kind, len(payload))
+        self._put(key, payload)
+
+    def _reply(self, episode: int, t: int, body: bytes) -> bytes:
+        payload = self._envelope(Kind.WORLD, max(episode, -1), max(t, -1), body)
+        self.meter.count(self.meter.sent, "sense", len(payload))
+        return payload
+
+    def report(self, episode: int, body: dict) -> None:
+        payload = self._envelope(Kind.REPORT, episode, -1, pack_map(body))
+        self.meter.count(self.meter.sent, "report", len(payload))
+        self._put(self.keys.world_report, payload)
+
+    def reject(self, reason: str, detail: str = "") -> None:
+        self.rejected[reason] += 1
+        n = self.rejected[reason]
+        # every reason the first few times, then sparsely: a flood must not become a log flood
+        if n <= 3 or n % 1000 == 0:
+            self.log.warning("rejected", reason=reason, detail=detail[:120], count=n)
+
+
+def check_start_fits(core: WorldCore) -> None:
+    """Refuse, at start, a map whose EpisodeStart no drone could open (its envelope limit)."""
+    K, N, S = core.world_shape
+    need = 8 * (K * N * S + N * (K + 1)) + 1024  # the history and the model, plus the map's keys
+    if need > MAX_PAYLOAD:
+        raise WorldError(
+            f"an episode start on this map ({N} cells × {S} slots × {K} past periods) takes {need} bytes, "
+            f"more than the {MAX_PAYLOAD} a drone accepts: use a smaller grid or fewer timeslots"
+        )
+
+
+# --- the Zenoh driver ---------------------------------------------------------------------------
+
+
+def _sample_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, channel: str):
+    def callback(sample) -> None:
+        try:
+            loop.call_soon_threadsafe(queue.put_nowait, (channel, bytes(sample.payload.to_bytes())))
+        except RuntimeError:  # the loop is closed: the service is shutting down
+            pass
+
+    return callback
+
+
+def _query_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
+    def callback(query) -> None:
+        try:
+            payload = bytes(query.payload.to_bytes()) if query.payload is not None else b""
+            loop.call_soon_threadsafe(queue.put_nowait, ("sense", payload, query))
+        except RuntimeError:  # the loop is closed: finalize the query so its querier is not kept waiting
+            query.drop()
+
+    return callback
+
+
+async def run_world(opts: WorldOptions) -> int:
+    log = get_logger("dorl.world").bind(swarm=opts.swarm)
+    keys = Keys(opts.swarm)
+    core = WorldCore(opts.cfg, opts.values)
+    check_start_fits(core)
+    incarnation = opts.incarnation or time.time_ns() // 1000
+    loop = asyncio.get_running_loop()
+    queue: asyncio.Queue = asyncio.Queue()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, queue.put_nowait, _STOP)
+
+    with open_session(opts.zenoh) as session:
+        driver = ZenohDriver(session, loop, queue)
+        service = WorldService(
+            core, keys, incarnation, put=driver.put, set_timer=driver.set_timer,
+            cancel_timer=driver.cancel_timer, period_timeout_s=opts.period_timeout_s,
+        )
+        declared = []
+        try:
+            declared.append(session.declare_subscriber(keys.world_ctl, _sample_bridge(loop, queue, "ctl")))
+            declared.append(session.declare_queryable(keys.world_sense, _query_bridge(loop, queue)))
+            # The token last, after the queryable exists: whoever sees the world alive can fly.
+            declared.append(session.liveliness().declare_token(keys.world_alive(incarnation)))
+            log.info("world up", incarnation=incarnation, drones=opts.cfg.drones, periods=opts.cfg.periods,
+                     split=opts.cfg.split, cells=core.world.N, slots=core.world.S)
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(_serve(service, keys, queue, log))
+        finally:
+            driver.cancel_all()
+            _drop_waiting_queries(queue)
+            for d in reversed(declared):
+                try:
+                    d.undeclare()
+                except Exception as err:  # the session may already be gone; we are leaving anyway
+                    log.debug("undeclare failed", error=str(err))
+    log.info("world stopped", rejected=dict(service.rejected), refused=dict(core.refused))
+    return 0
+
+
+async def _serve(service: WorldService, keys: Keys, queue: asyncio.Queue, log) -> None:
+    while not service.stop_requested:
+        item = await queue.get()
+        if item is _STOP:
+            return
+        kind = item[0]
+        if kind == "sense":
+            _answer(service, keys, item[1], item[2], log)
+            continue
+        try:
+            if kind == "ctl":
+                service.on_ctl(item[1])
+            elif kind == "timer":
+                service.on_timer(item[1])
+        except Exception:  # our own bug on one item: log it loudly, count it, keep serving
+            service.reject("internal-error")
+            log.exception("internal error while handling an item", kind=kind)
+
+
+def _answer(service: WorldService, keys: Keys, payload: bytes, query, log) -> None:
+    """Reply to one query and finalize it, whatever happens while handling it."""
+    with query:
+        try:
+            reply = service.on_sense(payload)
+        except Exception:  # our own bug on one flight: the drone still gets an answer
+            log.exception("internal error while answering a flight")
+            reply = service.internal_error_reply()
+        try:
+            query.reply(keys.world_sense, reply)
+        except zenoh.ZError as err:  # the querier is gone (timed out, or left): nothing to answer
+            service.reject("reply-failed", str(err))
+
+
+def _drop_waiting_queries(queue: asyncio.Queue) -> None:
+    while not queue.empty():
+        item = queue.get_nowait()
+        if item is not _STOP and item[0] == "sense":
+            item[2].drop()
