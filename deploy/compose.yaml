@@ -1,4 +1,5 @@
-# A swarm in containers on one host (or a Swarm-mode cluster):
+# An EPOS swarm over a plan dataset in containers on one host (or a Swarm-mode cluster); the
+# flying DO-RL swarm is compose.fly.yaml.
 #   DORL_ZENOH_PASSWORD=... docker compose -f deploy/compose.yaml up --scale agent=16 -d
 #   DORL_ZENOH_PASSWORD=... docker compose -f deploy/compose.yaml run --rm trigger
 # Every agent reads its own agent_<id>.plans from the dataset mounted at /data; Compose numbers

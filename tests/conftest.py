@@ -19,12 +19,16 @@ import pytest
 SWARM_GROUP = "swarm"
 SWARM_MODULES = {
     "test_agent_process.py",
+    "test_learner_service.py",
     "test_swarm_cli.py",
     "test_swarm_deploy.py",
     "test_swarm_faults.py",
     "test_swarm_fly.py",
+    "test_swarm_fly_faults.py",
     "test_swarm_netns.py",
     "test_swarm_run.py",
+    "test_swarm_train.py",
+    "test_swarm_sites.py",
     "test_world_service.py",
     "test_zenoh_auth.py",
 }

@@ -28,6 +28,19 @@ def test_agent_code_imports_neither_torch_nor_the_cli():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=30)
 
 
+def test_a_flying_drone_imports_neither_torch_nor_scipy():
+    """A drone holds a scenario (pydantic) and the world model, but not the learner (torch) nor
+    scipy (43 MB of a drone's memory when the energy model used its root finder)."""
+    code = (
+        "import sys\n"
+        "import dorl_runtime.agent.drone, dorl_runtime.agent.flight, dorl_runtime.agent.learning\n"
+        "import dorl_runtime.agent.process, dorl_runtime.agent.command_line\n"
+        "bad = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'scipy', 'matplotlib', 'libsumo'})\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=30)
+
+
 def test_agent_exits_cleanly_on_sigterm(tmp_path):
     ds = write_synthetic_dataset(tmp_path / "ds", agents=1, plans=2, dim=8)
     port = free_port()

@@ -3,12 +3,13 @@
 Read from the source with `ast` (nothing is imported), so a violation names the file and line.
 Layers, lowest first (a module may import its own layer and the ones below it, never above):
 
-    config.py, logs.py, atomic.py  <-  env/, policy/  <-  epos/  <-  agent/, coordinator/  <-  methods/, world/
-    <-  swarm/, experiments/  <-  cli/  <-  __main__
+    config.py, logs.py, atomic.py  <-  env/, policy/  <-  epos/  <-  agent/, coordinator/  <-  methods/, world/,
+    learner/  <-  swarm/, experiments/  <-  cli/  <-  __main__
 
 agent/ is what every drone process loads: it must not reach torch or the learner. world/ (the
 simulated swarm's stand-in for physics) holds the truth, never a learner: no torch, no
-coordinator/ although it sits above it.
+coordinator/ although it sits above it. learner/ (the learner service) is the one part that joins
+the two halves: the torch trainer of coordinator/ and the wire protocol of agent/.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ LAYERS: dict[str, int] = {
     "env": 1, "policy": 1,
     "epos": 2,
     "agent": 3, "coordinator": 3,
-    "methods": 4, "world": 4,
+    "methods": 4, "world": 4, "learner": 4,
     "swarm": 5, "experiments": 5,
     "cli": 6,
     "__main__": 7,  # `python -m dorl_runtime` runs the cli

@@ -19,7 +19,7 @@ from dorl_runtime.env.metrics import METRIC_NAMES
 from dorl_runtime.env.prediction import Predictor
 from dorl_runtime.env.traffic.testbed import load_testbed
 from dorl_runtime.env.world import Execution, World
-from dorl_runtime.world.core import WorldCore, WorldCoreError
+from dorl_runtime.world.core import WorldCore, WorldCoreError, WorldState, WorldStateError
 
 CFG = ScenarioConfig(drones=5, periods=4, plans={"per_group": 8})
 V = load_testbed("dense").values
@@ -271,3 +271,146 @@ def test_episode_numbers_only_go_up_and_a_new_episode_abandons_the_old():
     start = core.start_episode(6, 3)
     assert start.episode == 6 and core.state == core.state.__class__(6, 0, frozenset(), False)
     assert core.current_start is start
+
+
+# --- drones that leave ------------------------------------------------------------------------------
+
+
+def test_a_period_closes_as_soon_as_the_drones_that_can_still_fly_have_flown():
+    # GIVEN drone 2 leaves (its process died) during period 0, before flying it
+    core, ref = started()
+    plans = greedy_execution(ref)
+    fly_all(core, ref, plans, 1, 0, order=[0, 1, 3])
+    assert core.depart(2) and not core.depart(2)  # a repeated departure changes nothing
+    assert core.state.t == 0 and core.state.departed == {2}
+    # WHEN the last survivor flies, THEN the period closes at once, without drone 2
+    fly_all(core, ref, plans, 1, 0, order=[4])
+    want = ref.execute(without(plans, {2}, ref.stations.copy()))
+    [closed] = core.take_closed()
+    assert (closed.missing, closed.reason) == ((2,), "survivors-flew")
+    assert closed.outcome.metrics == want.metrics
+    # AND every later period waits for the survivors only
+    plans = greedy_execution(ref)
+    fly_all(core, ref, plans, 1, 1, order=[0, 1, 3, 4])
+    assert [(c.t, c.missing, c.reason) for c in core.take_closed()] == [(1, (2,), "survivors-flew")]
+
+
+def test_a_departure_closes_the_period_the_others_have_flown_already():
+    core, ref = started()
+    fly_all(core, ref, greedy_execution(ref), 1, 0, order=[0, 1, 2, 3])
+    assert core.take_closed() == []
+    core.depart(4)
+    assert [(c.missing, c.reason) for c in core.take_closed()] == [((4,), "survivors-flew")]
+
+
+def test_drones_absent_at_the_start_are_not_waited_for_and_with_none_left_the_episode_ends():
+    core = WorldCore(CFG, V)
+    core.start_episode(0, 3, absent=[1, 3, 99])  # 99 is no drone of the scenario: ignored
+    assert core.state.departed == {1, 3}
+    for u in (0, 2, 4):
+        core.depart(u)
+    # nobody is left to fly: every period closes, all missing, and the summary says why
+    assert core.state.done
+    s = core.summary()
+    assert s["closed_by"] == ["no-drone-left"] * CFG.periods and s["departed"] == list(range(CFG.drones))
+    assert core.depart(0) is False  # after the episode: nothing to leave
+
+
+# --- the state a restarted world resumes from --------------------------------------------------------
+
+
+def fly_greedy_period(core: WorldCore, ref: World, episode: int, order=None) -> Execution:
+    plans = greedy_execution(ref)
+    fly_all(core, ref, plans, episode, ref.t, order=order)
+    return plans
+
+
+def test_a_restored_core_finishes_the_episode_exactly_as_the_uninterrupted_one(tmp_path):
+    # GIVEN a world that wrote its state as it went: one period closed (drone 3 gone in it),
+    # and two flights of the next one answered
+    state = WorldState(tmp_path / "world.json")
+    core, ref = started(seed=6, episode=2)
+
+    def persist() -> None:
+        snapshot, entries = core.take_persist()
+        state.save(snapshot) if snapshot is not None else state.append(entries)
+
+    persist()
+    plans = fly_greedy_period(core, ref, 2, order=[0, 1, 2])
+    persist()
+    core.depart(3)
+    fly_all(core, ref, plans, 2, 0, order=[4])
+    persist()
+    ref.execute(without(plans, {3}, ref.stations.copy()))
+    plans = greedy_execution(ref)
+    answered = [core.on_flight(u, flight_of(plans, u, 2, 1, int(ref.stations[u]))) for u in (0, 1)]
+    persist()
+    assert state.entries_path.read_bytes().count(b"\n") == 2  # the two flights since the snapshot
+    # WHEN the process dies and a new core picks the state up
+    again = WorldCore(CFG, V)
+    again.restore(*state.load())
+    # THEN it is where the old one was: period 1 open with drones 0 and 1 flown, drone 3 gone
+    assert again.state == core.state and again.current_start.start == ref.start
+    assert again.take_closed() == []  # the old world reported those
+    # the same flight asked again (its reply was lost with the process) gets the same readings
+    repeat = again.on_flight(0, flight_of(plans, 0, 2, 1, int(ref.stations[0])))
+    assert np.array_equal(repeat.values, answered[0].values)
+    # AND the rest of the episode gives the uninterrupted world's truth to the bit
+    for c in (core, again):
+        fly_all(c, ref, plans, 2, 1, order=[2, 4])
+    ref.execute(without(plans, {3}, ref.stations.copy()))
+    while not ref.done:
+        plans = greedy_execution(ref)
+        for c in (core, again):
+            fly_all(c, ref, plans, 2, ref.t, order=[0, 1, 2, 4])
+        ref.execute(without(plans, {3}, ref.stations.copy()))
+    a, b = core.summary(), again.summary()
+    assert b["metrics"] == a["metrics"] and b["per_period"] == a["per_period"]
+    assert b["missing"] == a["missing"] == {str(t): [3] for t in range(CFG.periods)}
+    assert b["closed_by"] == a["closed_by"] == ["survivors-flew"] * CFG.periods
+    assert b["repeated"] == 1 and a["repeated"] == 0
+
+
+def test_a_snapshot_holds_what_the_entries_said_and_a_torn_last_line_is_dropped(tmp_path):
+    state = WorldState(tmp_path / "w.json")
+    assert state.load() is None  # no state yet: a fresh world
+    core, ref = started()
+    state.save(core.take_persist()[0])
+    plans = greedy_execution(ref)
+    core.on_flight(0, flight_of(plans, 0, 1, 0, int(ref.stations[0])))
+    snapshot, entries = core.take_persist()
+    assert snapshot is None and [e["drone"] for e in entries] == [0]
+    state.append(entries)
+    with open(state.entries_path, "ab") as f:
+        f.write(b'{"episode": 1, "t": 0, "drone": 1, "fli')  # the process died writing this line
+    again = WorldCore(CFG, V)
+    again.restore(*state.load())
+    assert again.state.flown == {0}
+    # the restored core writes one whole snapshot next, which holds the entry folded in
+    snapshot, entries = again.take_persist()
+    assert entries == [] and list(snapshot["open"]) == ["0"]
+    assert json.loads(json.dumps(snapshot)) == snapshot
+
+
+@pytest.mark.parametrize(("change", "says"), [
+    ({"format": "other"}, "not a world state"),
+    ({"scenario": {"drones": 9}}, "another scenario"),
+    ({"start": 1}, "starts at period"),
+    ({"closed": [{"reason": "all-flew"}]}, "KeyError"),
+])
+def test_a_state_that_does_not_fit_is_refused_naming_why(change, says):
+    core, _ref = started()
+    snapshot = {**core.snapshot(), **change}
+    fresh = WorldCore(CFG, V)
+    with pytest.raises(WorldStateError, match=says):
+        fresh.restore(snapshot)
+    assert fresh.state.episode is None  # nothing half-restored
+    with pytest.raises(WorldCoreError, match="fresh core"):
+        core.restore(core.snapshot())
+
+
+def test_a_damaged_state_file_is_refused(tmp_path):
+    path = tmp_path / "w.json"
+    path.write_text("{not json")
+    with pytest.raises(WorldStateError, match="not JSON"):
+        WorldState(path).load()

@@ -23,12 +23,12 @@ from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.baselines import greedy_execution
 from dorl_runtime.env.episodes import EpisodeResult
 from dorl_runtime.env.traffic.testbed import load_testbed
-from dorl_runtime.env.world import World
+from dorl_runtime.env.world import Execution, World
 from dorl_runtime.swarm.children import Children, dorl_command
 from dorl_runtime.swarm.processes import free_port
-from dorl_runtime.world.core import WorldCore
+from dorl_runtime.world.core import WorldCore, WorldState, WorldStateError
 from dorl_runtime.env.world import WorldError
-from dorl_runtime.world.service import WorldService, check_start_fits
+from dorl_runtime.world.service import WorldService, check_start_fits, resume_core
 
 from cli_helpers import dorl
 
@@ -189,6 +189,91 @@ def test_a_map_whose_episode_start_no_drone_could_open_is_refused_at_start():
     check_start_fits(WorldCore(CFG, V))  # the shipped testbeds fit easily
 
 
+def alive_key(drone: int, incarnation: int = 1) -> str:
+    return KEYS.alive(str(drone), incarnation)
+
+
+def test_a_drone_whose_token_goes_is_not_waited_for_and_a_new_token_waits_for_the_next_episode():
+    s, d = service()
+    for u in range(CFG.drones):
+        s.on_liveliness(alive_key(u), deleted=False)
+    s.on_ctl(ctl(WorldCommand("episode", 1, 5)))
+    pilot = Pilot(5)
+    f0, _f1 = pilot.flights(1)
+    readings_of(s.on_sense(flight_query(0, f0)))
+    # WHEN drone 1's process dies (its token goes), THEN the period closes without it at once
+    s.on_liveliness(alive_key(1), deleted=True)
+    s.on_liveliness(alive_key(1), deleted=True)  # Zenoh may say it twice
+    [period] = d.reports("period")
+    assert (period["t"], period["reason"], period["missing"]) == (0, "survivors-flew", [1])
+    assert d.timers == {}  # nothing left to time out
+    # AND a restarted drone 1 (a new incarnation) is not waited for in this episode
+    s.on_liveliness(alive_key(1, incarnation=2), deleted=False)
+    pilot.ref.execute(without_drone(pilot, 1))
+    readings_of(s.on_sense(flight_query(0, pilot.flights(1)[0])))
+    [_, period] = d.reports("period")
+    assert (period["t"], period["reason"], period["missing"]) == (1, "survivors-flew", [1])
+    # the next episode waits for it again; one gone before the start is not waited for at all
+    s.on_liveliness(alive_key(0), deleted=True)
+    s.on_ctl(ctl(WorldCommand("episode", 2, 5)))
+    assert d.reports("episode-started")[-1]["absent"] == [0]
+    assert s.core.state.departed == {0}
+    s.on_liveliness("dorl/other/alive/1/1", deleted=True)
+    s.on_liveliness(KEYS.alive("x", 1), deleted=True)
+    assert s.rejected == {"bad-liveliness-key": 2}
+
+
+def without_drone(pilot: Pilot, gone: int):
+    """The pilot's last plans with one drone not taking off (the world's view of that period)."""
+    p, st = pilot._plans, pilot.ref.stations
+    keep = [u != gone for u in range(CFG.drones)]
+    return Execution(
+        ones=tuple(o if k else np.zeros(0, np.int32) for o, k in zip(p.ones, keep)),
+        cost=np.where(keep, p.cost, 0.0), dest=np.where(keep, p.dest, st),
+        visits=tuple(v if k else np.zeros(0, np.int64) for v, k in zip(p.visits, keep)),
+    )
+
+
+def test_a_world_restarted_on_its_state_file_resumes_the_episode(tmp_path):
+    # GIVEN a world with a state file that dies after period 0 and drone 0's flight of period 1
+    path = tmp_path / "state.json"
+    s, d = service_with_state(path)
+    s.on_ctl(ctl(WorldCommand("episode", 1, 5)))
+    pilot = Pilot(5)
+    for u, f in enumerate(pilot.flights(1)):
+        readings_of(s.on_sense(flight_query(u, f)))
+    pilot.land()
+    f0, f1 = pilot.flights(1)
+    first = readings_of(s.on_sense(flight_query(0, f0)))
+    # WHEN a new world starts on the same file
+    again, d2 = service_with_state(path)
+    assert resume_core(again.core, again.state)
+    again.resumed()
+    # THEN it says where it resumed, and starts the period's timeout (its drones may be gone on)
+    [resumed] = d2.reports("resumed")
+    assert (resumed["episode"], resumed["t"], resumed["flown"]) == (1, 1, [0])
+    assert list(d2.timers.values()) == [2.5]
+    # AND drone 0 asking again gets the same readings; drone 1's flight ends the episode as uninterrupted
+    assert np.array_equal(readings_of(again.on_sense(flight_query(0, f0))).values, first.values)
+    readings_of(again.on_sense(flight_query(1, f1)))
+    pilot.land()
+    [ep] = d2.reports("episode")
+    assert ep["metrics"] == pilot.mean_metrics(5) and ep["missing"] == {}
+    assert ep["closed_by"] == ["all-flew", "all-flew"] and ep["repeated"] == 1
+    # a world with no file yet starts fresh; one on a file of another scenario is refused
+    assert resume_core(WorldCore(CFG, V), WorldState(tmp_path / "none.json")) is False
+    other = WorldCore(ScenarioConfig(drones=3, periods=2), V)
+    with pytest.raises(WorldStateError, match="state.json: the state is of another scenario"):
+        resume_core(other, WorldState(path))
+
+
+def service_with_state(path) -> tuple[WorldService, MemoryDriver]:
+    d = MemoryDriver()
+    s = WorldService(WorldCore(CFG, V), KEYS, 7, put=d.put, set_timer=d.set_timer, cancel_timer=d.cancel_timer,
+                     period_timeout_s=2.5, state=WorldState(path))
+    return s, d
+
+
 # --- a real process ---------------------------------------------------------------------------------
 
 
@@ -308,9 +393,67 @@ def test_dorl_world_exits_cleanly_on_sigterm(world):
     (["--swarm", "a/b"], "swarm name"),
     (["--incarnation", "-1"], "--incarnation"),
     (["--set", "periods=10000"], "fewer than periods=10000"),
+    (["--state", "/nonexistent/folder/state.json"], "no folder /nonexistent/folder"),
 ])
 def test_bad_options_are_one_line_and_exit_2(args, says):
     proc = dorl("world", "--connect", f"tcp/127.0.0.1:{free_port()}", *args, check=False, timeout=60)
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.startswith("dorl: error:") and says in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_dorl_world_killed_and_started_again_on_its_state_file_resumes_the_episode(tmp_path):
+    # GIVEN `dorl world --state FILE` behind a router, flying episode 1 of 2 drones
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    state = tmp_path / "world-state.json"
+
+    def world_argv(incarnation: int) -> list[str]:
+        return dorl_command("world", "--swarm", SWARM, "--connect", endpoint, "--testbed", "dense",
+                            "--set", f"drones={CFG.drones}", "--set", f"periods={CFG.periods}",
+                            "--state", str(state), "--incarnation", str(incarnation))
+
+    with Children(log_dir=str(tmp_path)) as kids:
+        r = kids.spawn("router", dorl_command("router", "--listen", endpoint), stdout=subprocess.PIPE)
+        assert r.proc.stdout.readline().startswith(b"dorl-router ready")
+        kids.spawn("world", world_argv(1))
+        client = Client(endpoint)
+        try:
+            assert client.alive.wait(30), (tmp_path / "world.log").read_text()
+            client.command(WorldCommand("episode", 1, 9))
+            client.report("episode-started")
+            pilot = Pilot(9)
+            for u, f in enumerate(pilot.flights(1)):
+                readings_of(client.sense(flight_query(u, f)))
+            pilot.land()
+            f0, f1 = pilot.flights(1)
+            first = readings_of(client.sense(flight_query(0, f0)))
+            # WHEN the world is killed mid-period and started again on the same file
+            kids["world"].kill()
+            kids.spawn("world", world_argv(2))
+            resumed = client.report("resumed", timeout=30)
+            assert (resumed["episode"], resumed["t"], resumed["flown"]) == (1, 1, [0])
+            wait_for_token(client, KEYS.world_alive(2))
+            # THEN the period goes on: drone 0 asking again reads the same, drone 1 flies, and the
+            # episode's truth is the uninterrupted one
+            assert np.array_equal(readings_of(client.sense(flight_query(0, f0))).values, first.values)
+            readings_of(client.sense(flight_query(1, f1)))
+            pilot.land()
+            episode = client.report("episode")
+            assert episode["metrics"] == pilot.mean_metrics(9) and episode["missing"] == {}
+        finally:
+            client.close()
+
+
+def wait_for_token(client: Client, key: str, timeout: float = 30) -> None:
+    """Until a liveliness token is seen (each get waits for the router's answer, up to 1 s)."""
+    deadline = time.monotonic() + timeout
+    while not any(r.ok is not None for r in client.session.liveliness().get(key, timeout=1.0)):
+        assert time.monotonic() < deadline, f"no {key} within {timeout} s"
+
+
+def test_a_state_file_that_cannot_be_resumed_is_refused_before_joining(tmp_path):
+    state = tmp_path / "state.json"
+    state.write_text("{half a file")
+    proc = dorl("world", "--connect", f"tcp/127.0.0.1:{free_port()}", "--state", str(state), check=False, timeout=60)
+    assert proc.returncode == 2 and "state.json: not a world state (not JSON" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr

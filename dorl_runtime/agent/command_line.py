@@ -25,6 +25,7 @@ def run(args: argparse.Namespace) -> int:
     # the process (asyncio, numpy, the runtime; structlog below): ~0.3 s that `--help` need not pay
     import asyncio
     from dorl_runtime.agent.flight import FlightTimeouts
+    from dorl_runtime.agent.learning import LearningError
     from dorl_runtime.agent.process import AgentOptions, run_agent
     from dorl_runtime.agent.runtime import AgentData
 
@@ -48,21 +49,27 @@ def run(args: argparse.Namespace) -> int:
         agent=agent, swarm=args.swarm, zenoh=zopts, dataset=args.dataset, max_plans=args.plans,
         incarnation=args.incarnation, epos_timeout_s=args.epos_timeout,
         flight=FlightTimeouts(run_s=args.run_timeout, sense_s=args.sense_timeout),
+        learn=args.train, weights_timeout_s=args.weights_timeout,
     )
     try:
         return asyncio.run(run_agent(opts, data, brain))
     except zenoh.ZError as err:  # cannot reach the router, or refused by it
         raise StartupError(f"agent {agent}: cannot join the swarm: {err}") from None
+    except LearningError as err:
+        raise StartupError(f"agent {agent}: {err}") from None
 
 
 def _drone_brain(args: argparse.Namespace, agent: int):
-    """A flying drone's brain from its scenario (the world's) and, for do-rl, its policy file."""
+    """A flying drone's brain from its scenario (the world's) and, for do-rl, its policy file
+    (a learning drone's policy comes from the learner)."""
     # pydantic (the scenario) and the world model's numpy code: only a flying drone needs them
     from dorl_runtime.agent.drone import DroneBrain
     from dorl_runtime.config import apply_overrides, load_config
     from dorl_runtime.policy.numpy_policy import NumpyPolicy
 
     cfg = apply_overrides(load_config(args.config), list(args.overrides))
+    if args.train:  # the learner sends the policy (agent/learning.py); training samples its actions
+        return DroneBrain(cfg, agent, args.method, None, sample=True, learning=True)
     policy = NumpyPolicy.load(args.policy) if args.method == "do-rl" else None
     return DroneBrain(cfg, agent, args.method, policy, sample=args.sample)
 

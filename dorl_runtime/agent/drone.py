@@ -60,11 +60,13 @@ class Decision:
 
 class DroneBrain:
     def __init__(self, cfg: ScenarioConfig, drone: int, method: str, policy: NumpyPolicy | None = None,
-                 sample: bool = False) -> None:
+                 sample: bool = False, learning: bool = False) -> None:
+        """`learning`: a do-rl drone of a training swarm, which starts without a policy and is
+        given each new version between episodes (`install_policy`, agent/learning.py)."""
         if method not in FLY_METHODS:
             raise ValueError(f"method {method!r}: a drone flies one of {', '.join(FLY_METHODS)}")
-        if method == "do-rl" and policy is None:
-            raise ValueError("method do-rl needs a policy")
+        if method == "do-rl" and policy is None and not learning:
+            raise ValueError("method do-rl needs a policy (or learning=True: the learner sends it one)")
         if not 0 <= drone < cfg.drones:
             raise ValueError(f"drone {drone} is not one of the scenario's {cfg.drones} drones (0..{cfg.drones - 1})")
         self.cfg, self.id, self.method, self.policy, self.sample = cfg, drone, method, policy, sample
@@ -84,6 +86,20 @@ class DroneBrain:
     @property
     def obs_dim(self) -> int:
         return observation_dim(self.M, self.N)
+
+    def abandon(self) -> None:
+        """Give up the episode under way (the next one starts before it ended): the brain is then
+        between episodes, as after its last period."""
+        self.episode = None
+        self._book = self._decision = self._flight = None
+
+    def install_policy(self, policy: NumpyPolicy) -> None:
+        """Fly `policy` from the next episode on; between episodes only, so that one episode is
+        flown by one policy (its hidden state starts from that policy's)."""
+        if not self.done:
+            raise DroneError(f"a new policy mid-episode (period {self.t} of episode {self._started().episode})")
+        policy.check_fits(self.obs_dim, self.U)
+        self.policy = policy
 
     # -- episode -----------------------------------------------------------------------------
 
@@ -136,6 +152,8 @@ class DroneBrain:
         obs = self.observation()
         probs = None
         if self.method == "do-rl":
+            if self.policy is None:
+                raise DroneError("a learning drone has no policy yet (install_policy before the episode)")
             logits, self.state = self.policy.forward(obs[None, :], self.state, np.array([self.id]))
             probs = softmax(logits)
             if self.sample:

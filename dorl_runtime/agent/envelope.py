@@ -30,6 +30,7 @@ class Kind(IntEnum):
     REPORT = 4
     VIEW = 5  # view agreement after a failure (sync to the new root, resume from it)
     WORLD = 6  # between a drone and the world service: episode starts, flights, readings
+    LEARN = 7  # between drones and the learner service: transitions, weights (agent/learning_protocol.py)
 
 
 class EnvelopeRejected(Exception):

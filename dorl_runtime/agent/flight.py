@@ -17,8 +17,9 @@ own readings only (its V̂ then drifts from the swarm's, and the report says so)
 does not answer is asked again, `sense_retries` times. Each is counted in the episode's report.
 
 Communication is counted by kind — `epos` (the selection runs), `observation` (the observation
-rounds), `world` (the episode start received, the flights sent and readings received) — as
-messages and application bytes this drone sent (and, for `world`, received).
+rounds), `world` (the episode start received, the flights sent and readings received), and for
+a learning drone `transitions` (sent) and `weights` (received; agent/learning.py) — as messages
+and application bytes this drone sent (and, for `world` and `weights`, received).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ if TYPE_CHECKING:  # the brain brings the scenario's pydantic and the world mode
 SELECTION, OBSERVATION = 0, 1
 MAX_PERIODS = 10_000  # what EpisodeStart accepts; keeps run numbers of episodes apart
 COMM_KINDS = ("epos", "observation", "world")
+LEARN_KINDS = ("transitions", "weights")  # a learning drone's (agent/learning.py); zero otherwise
 
 
 def run_number(episode: int, t: int, phase: int) -> int:
@@ -60,7 +62,7 @@ class EpisodeLog:
 
     episode: int
     periods: int = 0
-    comm: dict[str, list[int]] = field(default_factory=lambda: {k: [0, 0] for k in COMM_KINDS})
+    comm: dict[str, list[int]] = field(default_factory=lambda: {k: [0, 0] for k in (*COMM_KINDS, *LEARN_KINDS)})
     world_received: list[int] = field(default_factory=lambda: [0, 0])
     timeouts: dict[str, int] = field(default_factory=dict)
 
@@ -80,13 +82,15 @@ class EpisodeLog:
 
 Sense = Callable[[bytes], Awaitable[bytes | None]]  # one query to the world: payload in, reply out (None: no reply)
 OnPeriod = Callable[["Decision", float, bool], None]  # (decision, reward, last period): a transition
+OnEpisode = Callable[[EpisodeStart, "EpisodeLog"], None]  # before the brain resets: e.g. new weights
 
 
 class FlightLoop:
     def __init__(self, brain: DroneBrain, rt: AgentRuntime, sense: Sense,
-                 timeouts: FlightTimeouts = FlightTimeouts(), on_period: OnPeriod | None = None) -> None:
+                 timeouts: FlightTimeouts = FlightTimeouts(), on_period: OnPeriod | None = None,
+                 on_episode: OnEpisode | None = None) -> None:
         self.brain, self.rt, self._sense, self.timeouts = brain, rt, sense, timeouts
-        self.on_period = on_period
+        self.on_period, self.on_episode = on_period, on_episode
         self.episodes: asyncio.Queue[EpisodeStart] = asyncio.Queue(maxsize=4)
         self._waiting: dict[int, asyncio.Future] = {}
         self._last_episode = -1
@@ -135,8 +139,11 @@ class FlightLoop:
 
     async def fly_episode(self, start: EpisodeStart) -> EpisodeLog:
         brain = self.brain
+        log = EpisodeLog(start.episode)
+        if self.on_episode is not None:
+            self.on_episode(start, log)
         brain.reset(start)
-        log = self.log = EpisodeLog(start.episode)
+        self.log = log
         log.world_received[0] += 1
         log.world_received[1] += getattr(self, "_world_bytes", 0)
         while not brain.done and not self.rt.stop_requested:
@@ -201,11 +208,16 @@ class FlightLoop:
         rt = self.rt
         payload = Envelope(rt.keys.swarm, Kind.WORLD, rt.name, rt.incarnation, flight.episode, 0, "", flight.t,
                            flight.to_body()).encode()
+        loop = asyncio.get_running_loop()
         for _ in range(self.timeouts.sense_retries):
             log.count("world", 1, len(payload))
+            asked = loop.time()
             reply = await self._sense(payload)
             if reply is None:
                 log.timeout("world-silent")
+                # with no world serving, a query ends at once: ask again one sense_s after the last
+                # ask, so the retries span sense_retries · sense_s (a world restarting comes back)
+                await asyncio.sleep(max(0.0, self.timeouts.sense_s - (loop.time() - asked)))
                 continue
             log.world_received[0] += 1
             log.world_received[1] += len(reply)

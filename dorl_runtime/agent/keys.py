@@ -10,6 +10,11 @@
     dorl/<swarm>/world/sense                the world's queryable: a drone's flight in, its readings back
     dorl/<swarm>/world/report               world → orchestrator: ground-truth periods and episodes
     dorl/<swarm>/world/alive/<incarnation>  liveliness token of the world service
+    dorl/<swarm>/learn/transition/<drone>   drone → learner: one period's transition (no drone listens)
+    dorl/<swarm>/learn/weights              learner → drones: a new version of the policy
+    dorl/<swarm>/learn/latest               the learner's queryable: its newest weights (late joiners)
+    dorl/<swarm>/learn/report               learner → orchestrator: versions published, drops, masks
+    dorl/<swarm>/learn/alive/<incarnation>  liveliness token of the learner service
 
 Point-to-point messages are puts on the receiver's own key, so the router forwards each one to
 exactly one subscriber: a tree iteration costs 2·(U − 1) deliveries, not a broadcast.
@@ -98,6 +103,34 @@ class Keys:
     @property
     def world_alive_all(self) -> str:
         return f"{self.prefix}/world/alive/*"
+
+    # -- the learner service (agent/learning_protocol.py) ---------------------------------------
+
+    def learn_transition(self, drone: str) -> str:
+        return f"{self.prefix}/learn/transition/{drone}"
+
+    @property
+    def learn_transition_all(self) -> str:
+        return f"{self.prefix}/learn/transition/*"
+
+    @property
+    def learn_weights(self) -> str:
+        return f"{self.prefix}/learn/weights"
+
+    @property
+    def learn_latest(self) -> str:
+        return f"{self.prefix}/learn/latest"
+
+    @property
+    def learn_report(self) -> str:
+        return f"{self.prefix}/learn/report"
+
+    def learn_alive(self, incarnation: int) -> str:
+        return f"{self.prefix}/learn/alive/{incarnation}"
+
+    @property
+    def learn_alive_all(self) -> str:
+        return f"{self.prefix}/learn/alive/*"
 
     def parse_alive(self, key: str) -> tuple[str, int] | None:
         """(id, incarnation) of a liveliness key, None for anything else."""

@@ -89,6 +89,12 @@ def add_agent_options(p: argparse.ArgumentParser) -> None:
     f.add_argument("--policy", metavar="FILE", help="The policy .npz a do-rl drone flies.")
     f.add_argument("--sample", action="store_true",
                    help="Sample the policy's action (training) instead of taking the most likely one.")
+    f.add_argument("--train", action="store_true",
+                   help="do-rl, learning (`dorl learner` runs): no --policy; fetch the learner's newest weights "
+                   "at start, fly the newest version held (sampling actions), send each period's transition "
+                   "to the learner.")
+    f.add_argument("--weights-timeout", type=float, default=60.0, metavar="S",
+                   help="--train: bound on fetching the learner's weights at start, seconds (default 60).")
     f.add_argument("--run-timeout", type=float, default=60.0,
                    help="Bound on one EPOS run of a period, seconds (default 60).")
     f.add_argument("--sense-timeout", type=float, default=5.0,
@@ -102,8 +108,14 @@ def check_agent_mode(args: argparse.Namespace) -> None:
         raise StartupError("give --dataset DIR (an EPOS agent) or --method do-rl|epos|greedy (a flying drone)")
     if args.method is not None and args.dataset is not None:
         raise StartupError("--dataset and --method exclude each other: an agent serves a dataset or flies")
-    if args.method == "do-rl" and not args.policy:
-        raise StartupError("--method do-rl needs --policy FILE (the policy .npz the drone flies)")
+    if args.train and args.method != "do-rl":
+        raise StartupError("--train is for --method do-rl (a drone that learns its policy)")
+    if args.train and args.policy:
+        raise StartupError("--train and --policy exclude each other: a learning drone flies the learner's weights")
+    if args.method == "do-rl" and not args.policy and not args.train:
+        raise StartupError("--method do-rl needs --policy FILE (the policy .npz the drone flies), or --train")
+    if not args.weights_timeout > 0:
+        raise StartupError(f"--weights-timeout {args.weights_timeout}: must be a positive number of seconds")
     if args.method is None and (args.config or args.overrides or args.policy):
         raise StartupError("--config, --set and --policy are for a flying drone (--method)")
 

@@ -22,6 +22,7 @@ import zenoh
 
 from dorl_runtime.agent.flight import FlightLoop, FlightTimeouts
 from dorl_runtime.agent.keys import Keys
+from dorl_runtime.agent.learning import DroneLearning, LearningError
 from dorl_runtime.agent.runtime import AgentData, AgentRuntime
 from dorl_runtime.agent.zconf import ZenohOptions, open_session
 from dorl_runtime.logs import get_logger
@@ -43,6 +44,8 @@ class AgentOptions:
     epos_timeout_s: float = 1.0
     sync_resend_s: float = 0.5
     flight: FlightTimeouts = FlightTimeouts()
+    learn: bool = False  # a learning drone: weights from the learner, transitions to it (agent/learning.py)
+    weights_timeout_s: float = 60.0  # bound on fetching the learner's newest weights at start
 
 
 class ZenohDriver:
@@ -143,10 +146,17 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: Dr
             sync_resend_s=opts.sync_resend_s,
         )
         declared = []
-        flight = None
+        flight = learning = None
+        if opts.learn:
+            learning = DroneLearning(brain, rt, driver.put)
         if brain is not None:
-            flight = FlightLoop(brain, rt, _sense_via(session, keys.world_sense, opts.flight.sense_s), opts.flight)
+            flight = FlightLoop(brain, rt, _sense_via(session, keys.world_sense, opts.flight.sense_s), opts.flight,
+                                on_period=learning.on_period if learning else None,
+                                on_episode=learning.on_episode if learning else None)
         try:
+            if learning is not None:  # weights first: a drone that others see alive can fly
+                declared.append(session.declare_subscriber(keys.learn_weights, _bridge(loop, queue, "weights")))
+                await _fetch_weights(session, keys.learn_latest, learning, opts.weights_timeout_s)
             if flight is not None:
                 declared.append(session.declare_subscriber(keys.world_episode, _bridge(loop, queue, "world")))
             declared.append(session.declare_subscriber(keys.epos_inbox(rt.name), _bridge(loop, queue, "epos")))
@@ -162,7 +172,7 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: Dr
                 log.info("agent up", incarnation=incarnation, plans=len(data.plans), dim=data.plans.dim)
             flying = asyncio.create_task(_fly(flight, log)) if flight is not None else None
             try:
-                await _consume(rt, queue, log, flight)
+                await _consume(rt, queue, log, flight, learning)
             finally:
                 if flying is not None:
                     flying.cancel()
@@ -193,7 +203,26 @@ async def _fly(flight: FlightLoop, log) -> None:
                               if flight.brain.episode is not None else -1})
 
 
-async def _consume(rt: AgentRuntime, queue: asyncio.Queue, log, flight: FlightLoop | None = None) -> None:
+async def _fetch_weights(session, key: str, learning: DroneLearning, timeout_s: float) -> None:
+    """The learner's newest weights (a get on learn/latest, asked again each second until
+    `timeout_s`); LearningError when none came."""
+
+    def query() -> list[bytes]:
+        return [bytes(r.ok.payload.to_bytes()) for r in session.get(key, timeout=1.0) if r.ok is not None]
+
+    deadline = time.monotonic() + timeout_s
+    while learning.held is None:
+        began = time.monotonic()
+        if began > deadline:
+            raise LearningError(f"no weights from the learner on {key} within {timeout_s:.0f}s (is `dorl learner` up?)")
+        for payload in await asyncio.to_thread(query):
+            learning.on_weights_payload(payload)
+        if learning.held is None:  # no learner answers yet: ask again once a second, not in a tight loop
+            await asyncio.sleep(max(0.0, began + 1.0 - time.monotonic()))
+
+
+async def _consume(rt: AgentRuntime, queue: asyncio.Queue, log, flight: FlightLoop | None = None,
+                   learning: DroneLearning | None = None) -> None:
     while not rt.stop_requested:
         item = await queue.get()
         if item is _STOP:
@@ -203,6 +232,9 @@ async def _consume(rt: AgentRuntime, queue: asyncio.Queue, log, flight: FlightLo
             if kind == "world" and flight is not None:
                 rt.meter.received(item[1], len(item[2]))
                 flight.on_episode_payload(item[2])
+            elif kind == "weights" and learning is not None:
+                rt.meter.received(item[1], len(item[2]))
+                learning.on_weights_payload(item[2])
             elif kind == "alive":
                 rt.on_liveliness(item[1], item[2])
             elif kind == "timer":

@@ -115,6 +115,10 @@ def build_config(opts: ZenohOptions):
     _put(conf, "scouting/multicast/enabled", False)
     _put(conf, "scouting/gossip/enabled", opts.mode == "router")
     _put(conf, "transport/link/tx/lease", int(opts.lease_ms))
+    # No shared memory between processes of one machine: Zenoh 1.x otherwise hands messages over
+    # 3 KB to local peers through /dev/shm, and those bytes never cross the links whose traffic
+    # the swarm reports (measured: wire bytes undercounted, and varying between identical runs).
+    _put(conf, "transport/shared_memory/enabled", False)
     # keep_alive is a divisor of the lease: 4 messages per lease on an idle link.
     _put(conf, "transport/link/tx/keep_alive", 4)
     # Deeper transmit queues (batches) than the default 2: a router fans a burst of U − 1 shares

@@ -20,6 +20,7 @@ from dorl_runtime.cli import (
     epos,
     evaluate,
     experiment,
+    learner,
     router,
     swarm,
     traffic,
@@ -30,7 +31,7 @@ from dorl_runtime.cli.errors import UserError
 from dorl_runtime.cli.lazy import CommandParser
 
 # the order `dorl --help` lists the commands in
-COMMANDS = (demo, traffic, config_cmd, epos, router, agent, world, swarm, train, evaluate, experiment)
+COMMANDS = (demo, traffic, config_cmd, epos, router, agent, world, learner, swarm, train, evaluate, experiment)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,6 +12,7 @@ from dorl_runtime.cli.epos_options import add_epos_options, epos_config_from_arg
 from dorl_runtime.cli.errors import UserError
 from dorl_runtime.cli.swarm_checks import check_log_dir, stop_on_signals
 from dorl_runtime.cli.swarm_fly import add_fly_parser
+from dorl_runtime.cli.swarm_train import add_train_parser
 
 EPOS_GROUP = "EPOS (as `dorl epos run`)"
 
@@ -68,6 +69,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     add_epos_options(rn.add_argument_group(EPOS_GROUP))
     rn.set_defaults(func=run_remote)
     add_fly_parser(ssub)
+    add_train_parser(ssub)
 
 
 def _agents_of(dataset: str, n: int | None) -> list[int]:

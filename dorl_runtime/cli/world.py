@@ -1,12 +1,15 @@
 """`dorl world`: the world service of a simulated swarm (dorl_runtime/world/service.py).
 
 It loads the scenario and the testbed the way `dorl evaluate` does (cli/config_options.py), joins
-the swarm's router as a client and serves until a stop command or SIGTERM.
+the swarm's router as a client and serves until a stop command or SIGTERM. With `--state FILE`
+it keeps its state there as it goes and, started again on the same file, resumes the episode.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
 from dorl_runtime.cli.config_options import add_config_options, config_from_args
 from dorl_runtime.cli.errors import UserError
@@ -40,6 +43,11 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--period-timeout", type=float, default=10.0, metavar="S",
                    help="Seconds after a period's first flight before it closes without the drones "
                    "that have not flown (default 10).")
+    p.add_argument("--state", metavar="FILE", default=None,
+                   help="Keep the world's state in FILE (JSON: the episode, its seed and every flight; "
+                   "written atomically at each episode start and period close, each flight appended to "
+                   "FILE.flights before its reply). Started with an existing FILE, the world resumes "
+                   "that episode where it was: the drones ask again and the period goes on.")
     p.add_argument("--incarnation", type=int, default=0,
                    help="Incarnation number of the liveliness token (default: from the clock).")
     p.add_argument("--connect-timeout-ms", type=int, default=5000,
@@ -75,6 +83,8 @@ def _options(args: argparse.Namespace):
 
     if args.incarnation < 0:
         raise UserError(f"--incarnation {args.incarnation}: must be 0 (from the clock) or above")
+    if args.state is not None:
+        _check_state_path(Path(args.state))
     cfg = config_from_args(args, testbed=args.testbed, split=args.split)
     try:
         check_name("swarm name", args.swarm)
@@ -85,8 +95,18 @@ def _options(args: argparse.Namespace):
         )
         values = load_testbed(cfg.testbed).values
         return WorldOptions(args.swarm, zopts, cfg, values, period_timeout_s=args.period_timeout,
-                            incarnation=args.incarnation)
+                            incarnation=args.incarnation, state=args.state)
     except StartupError as err:
         raise UserError(str(err)) from None
     except ValueError as err:  # a bad name, endpoint, lease or timeout; TestbedError is one too
         raise UserError(str(err)) from None
+
+
+def _check_state_path(path: Path) -> None:
+    folder = path.parent
+    if path.is_dir():
+        raise UserError(f"--state {path}: is a folder; name a file in it")
+    if not folder.is_dir():
+        raise UserError(f"--state {path}: no folder {folder} (create it first)")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError(f"--state {path}: cannot write in {folder}")

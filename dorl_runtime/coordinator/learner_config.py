@@ -106,6 +106,15 @@ class LearnerConfig(BaseModel):
     )
     head_gain: float = Field(0.01, gt=0, le=10, description="Orthogonal-init gain of the 9-logit action head (MAPPO gain: 0.01).")
 
+    # -- the swarm's learner service (`dorl learner`, `dorl swarm train`) ---------------------
+    max_staleness: int = Field(
+        2, ge=0, le=1_000_000,
+        description="Asynchronous swarm training: a transition a drone took with weights more than "
+        "this many versions older than the learner's newest is dropped (counted), so an update "
+        "learns from a policy near the one it changes. 0 keeps only the newest version's. Unused "
+        "in-process and in sync mode (there every transition acts with the newest weights).",
+    )
+
     # -- evaluation, logs, checkpoints --------------------------------------------------------
     eval_interval: int = Field(250, ge=0, le=10_000_000, description="Evaluate every this many training episodes (0: never during training).")
     eval_episodes: int = Field(8, ge=1, le=10_000, description="Evaluation-split episodes per evaluation (greedy actions, fixed seeds 0..n-1).")

@@ -97,21 +97,13 @@ def collect(
     for t in range(env.horizon):
         t0 = time.perf_counter()
         actions, state = policy_actions(policy, obs, state, action_uniforms(seeds, U, t) if sample else None)
-        x = torch.from_numpy(obs)[None]
-        rec["ah"].append(ha.numpy())
-        logits, ha = actor(x, ha)
-        logp_all = torch.log_softmax(logits[0], dim=-1).numpy()
-        if critic is not None:
-            rec["ch"].append(hc.numpy())
-            v, hc = critic(x, hc)
-            rec["values"].append(v[0].numpy())
+        ha, hc = network_step(actor, critic, obs, actions, ha, hc, rec)
         t_policy += time.perf_counter() - t0
         t0 = time.perf_counter()
         res = env.step(actions)
         t_env += time.perf_counter() - t0
         rec["obs"].append(obs)
         rec["actions"].append(actions)
-        rec["logp"].append(np.take_along_axis(logp_all, actions[..., None], -1)[..., 0])
         rec["rewards"].append(res.rewards)
         rec["dones"].append(res.dones)
         if res.valid is not None:
@@ -128,8 +120,37 @@ def collect(
     if timings is not None:
         timings["policy"] = timings.get("policy", 0.0) + t_policy
         timings["env"] = timings.get("env", 0.0) + t_env
+    return assemble(rec, episodes, ha.shape)
+
+
+def network_step(actor: torch.nn.Module, critic: torch.nn.Module | None, obs: np.ndarray, actions: np.ndarray,
+                 ha: torch.Tensor, hc: torch.Tensor | None, rec: dict[str, list]) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """One step of the torch networks on the (E, U, D) observations of E episodes — the hidden
+    states before it, log π of the (E, U) actions taken, the critic's values — recorded into
+    `rec`; the hidden states after it. Collection and `replay.replay_rollout` both step through
+    here, so a rollout rebuilt from a swarm's transitions has the very batch shapes, and so the
+    very bits, of one collected in process."""
+    x = torch.from_numpy(obs)[None]
+    rec["ah"].append(ha.numpy())
+    logits, ha = actor(x, ha)
+    logp_all = torch.log_softmax(logits[0], dim=-1).numpy()
+    rec["logp"].append(np.take_along_axis(logp_all, actions[..., None], -1)[..., 0])
+    if critic is not None:
+        rec["ch"].append(hc.numpy())
+        v, hc = critic(x, hc)
+        rec["values"].append(v[0].numpy())
+    return ha, hc
+
+
+def assemble(rec: dict[str, list], episodes: list[dict[str, Any]], hidden_shape: tuple[int, ...],
+             mask: np.ndarray | None = None) -> Rollout:
+    """The `Rollout` of the per-step records (`network_step` and the env's steps); `mask`, when
+    given, replaces the env's validity flags."""
     T = len(rec["obs"])
+    E, U = rec["actions"][0].shape
     zeros = np.zeros((T, E, U), dtype=np.float32)
+    if mask is None and rec.get("valid"):
+        mask = np.stack(rec["valid"]).astype(np.float32)
     return Rollout(
         obs=np.stack(rec["obs"]),
         actions=np.stack(rec["actions"]),
@@ -138,7 +159,7 @@ def collect(
         rewards=np.stack(rec["rewards"]),
         dones=np.stack(rec["dones"]),
         actor_h=np.stack(rec["ah"]),
-        critic_h=np.stack(rec["ch"]) if rec["ch"] else np.zeros((T, *ha.shape), dtype=np.float32),
+        critic_h=np.stack(rec["ch"]) if rec["ch"] else np.zeros((T, *hidden_shape), dtype=np.float32),
         episodes=episodes,
-        mask=np.stack(rec["valid"]).astype(np.float32) if rec["valid"] else None,
+        mask=mask,
     )

@@ -1,9 +1,11 @@
 """The training loop: rollouts, PPO updates, evaluation, CSV/TensorBoard logs, checkpoints.
 
-One iteration = one rollout of `envs` episodes + one PPO update. Everything random is derived
-from (seed, iteration) — episode starts from (seed, episode index), action sampling and
-minibatch order from (seed, update index) — so the state worth saving is just the networks, the
-optimisers, the value normaliser and two counters. A checkpoint holds exactly that, and
+One iteration = one rollout of `envs` episodes + one PPO update. The update takes any rollout
+(`Trainer.learn`): the learner service (dorl_runtime/learner/) hands it one rebuilt from a
+swarm's transitions and logs and checkpoints it with `begin` and `record`, as `train` does.
+Everything random is derived from (seed, iteration) — episode starts from (seed, episode
+index), action sampling and minibatch order from (seed, update index) — so the state worth
+saving is just the networks, the optimisers, the value normaliser and two counters. A checkpoint holds exactly that, and
 `Trainer.resume` continues bit for bit as if the run had never stopped (tested).
 
 Files in the run folder:
@@ -34,7 +36,7 @@ from dorl_runtime.coordinator.learner import PPOLearner
 from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.policy.numpy_policy import NumpyPolicy
 from dorl_runtime.coordinator.policy import export_policy
-from dorl_runtime.coordinator.rollout import collect
+from dorl_runtime.coordinator.rollout import Rollout, collect
 from dorl_runtime.env.metrics import METRIC_NAMES
 from dorl_runtime.env.vecenv import VecMultiAgentEnv, episode_seed
 from dorl_runtime.logs import get_logger
@@ -299,14 +301,22 @@ class Trainer:
         collected while the critic's minibatch steps still run in their thread (`overlap`) and
         kept for the next call. It is a pure function of the actor, the episode seeds and
         (seed, update index), so this changes no result; a stop or a resume collects it again."""
-        cfg = self.cfg
-        n = min(cfg.envs, self.env.num_envs, cfg.episodes - self.episode)
         here = (self.episode, self.update_index)
         if self._prefetched is not None and self._prefetched[0] == here:
             _, ro, rollout_s = self._prefetched
         else:
             ro, rollout_s = self._rollout(*here)
         self._prefetched = None
+        return self.learn(ro, rollout_s, prefetch=True)
+
+    def learn(self, ro: Rollout, rollout_s: float = 0.0, prefetch: bool = False) -> dict[str, Any]:
+        """One PPO update on a rollout of ro.n_envs episodes — collected here (`iterate`) or
+        rebuilt from a swarm's transitions (`coordinator.replay`); returns the row to log.
+        `prefetch`: collect the next update's rollout while the bptt kernel's critic steps run."""
+        cfg = self.cfg
+        n = ro.n_envs
+        if n > cfg.episodes - self.episode:
+            raise ValueError(f"a rollout of {n} episodes at episode {self.episode} runs past episodes={cfg.episodes}")
         t0 = time.perf_counter()
         overlap = None
         if self.learner.critic_after_rollout():
@@ -315,7 +325,7 @@ class Trainer:
             after = (self.episode + n, self.update_index + 1)
 
             def overlap() -> None:
-                if after[0] < cfg.episodes and not self._stop:
+                if prefetch and after[0] < cfg.episodes and not self._stop:
                     nxt, seconds = self._rollout(*after)
                     self._prefetched = (after, nxt, seconds)
 
@@ -343,28 +353,15 @@ class Trainer:
     def train(self, on_update: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
         """Train until cfg.episodes (or a stop request); returns the rows logged by this call."""
         cfg = self.cfg
-        if self.out is not None:
-            self.out.mkdir(parents=True, exist_ok=True)
-            (self.out / "run.json").write_text(json.dumps(
-                {"learner": cfg.model_dump(), "env": self.env.describe(), "meta": self.meta}, indent=2))
         start = time.perf_counter()
+        self.begin()
         rows: list[dict[str, Any]] = []
-        if self.episode == 0 and cfg.eval_interval and self._last_eval_episode is None:
-            self.evaluate()  # the untrained policy: the start of the training curve
         try:
             while self.episode < cfg.episodes and not self._stop:
                 before = self.episode
                 row = self.iterate()
-                row["wall_s"] = time.perf_counter() - start
-                self._append("train.csv", TRAIN_COLUMNS, row)
-                self._tb_scalars("train", row)
+                self.record(row, before, start)
                 rows.append(row)
-                done = self.episode >= cfg.episodes
-                crossed = lambda k: k and before // k != self.episode // k  # noqa: E731
-                if crossed(cfg.eval_interval) or (done and cfg.eval_interval and self._last_eval_episode != self.episode):
-                    row["eval"] = self.evaluate()
-                if crossed(cfg.checkpoint_interval) or done or self._stop:
-                    self.save_checkpoint()
                 if on_update is not None:
                     on_update(row)
         finally:
@@ -372,6 +369,31 @@ class Trainer:
                 self._tb.flush()
         self.timings["train_wall_s"] = self.timings.get("train_wall_s", 0.0) + time.perf_counter() - start
         return rows
+
+    def begin(self) -> None:
+        """What a run does before its first update: run.json, and the evaluation of the untrained
+        policy (the start of the training curve) unless the run resumed past it."""
+        cfg = self.cfg
+        if self.out is not None:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "run.json").write_text(json.dumps(
+                {"learner": cfg.model_dump(), "env": self.env.describe(), "meta": self.meta}, indent=2))
+        if self.episode == 0 and cfg.eval_interval and self._last_eval_episode is None:
+            self.evaluate()
+
+    def record(self, row: dict[str, Any], before: int, start: float) -> None:
+        """After the update that took the run from episode `before` to `self.episode`: its row in
+        train.csv (wall seconds since `start`), and the evaluation and checkpoint it is due."""
+        cfg = self.cfg
+        row["wall_s"] = time.perf_counter() - start
+        self._append("train.csv", TRAIN_COLUMNS, row)
+        self._tb_scalars("train", row)
+        done = self.episode >= cfg.episodes
+        crossed = lambda k: k and before // k != self.episode // k  # noqa: E731
+        if crossed(cfg.eval_interval) or (done and cfg.eval_interval and self._last_eval_episode != self.episode):
+            row["eval"] = self.evaluate()
+        if crossed(cfg.checkpoint_interval) or done or self._stop:
+            self.save_checkpoint()
 
     def close(self) -> None:
         if self._tb is not None:

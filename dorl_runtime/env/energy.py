@@ -39,16 +39,34 @@ def induced_velocity(cfg: EnergyConfig) -> float:
     vc, vs = v * math.cos(theta), v * math.sin(theta)
 
     # f is strictly increasing in v_i >= 0 (product of two increasing positive terms minus a
-    # constant), so it has exactly one positive root; bracket it and let brentq find it.
+    # constant), so it has exactly one positive root: bracket it and bisect until the bracket
+    # holds no float between its ends. Plain bisection rather than scipy's brentq: a drone
+    # process computes this too, and scipy.optimize alone is ~43 MB of its memory.
     def f(vi: float) -> float:
         return vi * math.sqrt(vc * vc + (vs + vi) ** 2) - k
 
-    from scipy.optimize import brentq  # scipy.optimize: 0.7 s of import; `dorl` loads env for every command
+    return bisect_root(f, 0.0, _bracket(f))
 
+
+def _bracket(f) -> float:
     hi = 1.0
     while f(hi) < 0:
         hi *= 2.0
-    return brentq(f, 0.0, hi, xtol=1e-12, rtol=1e-12)
+    return hi
+
+
+def bisect_root(f, lo: float, hi: float) -> float:
+    """The root of an increasing f in [lo, hi] (f(lo) <= 0 <= f(hi)) to the last float: the end
+    of the final bracket where |f| is smaller."""
+    for _ in range(2000):  # ~1100 halvings reach any float bracket's end; the bound is a guard
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:
+            break
+        if f(mid) < 0:
+            lo = mid
+        else:
+            hi = mid
+    return lo if abs(f(lo)) <= abs(f(hi)) else hi
 
 
 def flight_power_w(cfg: EnergyConfig) -> float:

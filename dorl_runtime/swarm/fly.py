@@ -6,16 +6,23 @@ flying one episode per seed, and what it measured.
 
 The orchestrator starts the processes, waits until every drone sees all the others and the world
 serves, then, per seed, tells the world to start an episode and waits (bounded) for the world's
-ground truth and every drone's account of it. It carries no drone traffic. The report has the
-shape of `dorl evaluate --json` — `{method, seeds, metrics: {name: {mean, std}}}`, the metrics
-being the world's, computed exactly as the in-process World does — plus `communication` (by
-kind: messages and application bytes the drones counted; the wire bytes the kernel counted on
-the links to the router), `episodes` (each seed's start, metrics and missing drones) and `faults`.
+ground truth and the account of every drone that can still give one: a drone whose process is
+dead or frozen, or that a fault keeps out of the episode, is not waited for (the processes say
+who is alive). It carries no drone traffic. The report has the shape of `dorl evaluate --json` —
+`{method, seeds, metrics: {name: {mean, std}}}`, the metrics being the world's, computed exactly
+as the in-process World does — plus `communication` (by kind: messages and application bytes the
+drones counted; the wire bytes the kernel counted on the links to the router), `episodes` (each
+seed's start, metrics, and per period the drones that did not fly and why) and `faults` (the
+fault plan's, swarm/fly_faults.py: what each did, to whom, when it landed).
+
+The world runs on a state file in the swarm's scratch folder, so a world restarted by a fault
+resumes its episode.
 """
 
 from __future__ import annotations
 
 import asyncio
+import os
 import secrets
 import time
 from dataclasses import dataclass, field
@@ -26,6 +33,7 @@ from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.world_protocol import WorldCommand
 from dorl_runtime.agent.zconf import Credentials
 from dorl_runtime.env.episodes import summarise_means
+from dorl_runtime.swarm.fly_faults import FlyFaultInjector, WorldProcess, check_fly_plan
 from dorl_runtime.swarm.observer import SwarmObserver, next_within
 from dorl_runtime.swarm.processes import SwarmProcesses
 from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
@@ -35,11 +43,13 @@ LEARNER_KINDS = ("transitions", "weights")  # counted by `swarm train`; a flying
 
 @dataclass
 class FlySpec:
-    swarm: SwarmSpec  # dataset None; agent_args make the agents drones (--method, --config/--set, --policy)
+    swarm: SwarmSpec  # dataset None; agent_args make the agents drones (--method, --config/--set, --policy);
+    # swarm.faults: a flying plan (faults.parse_plan(..., flying=True)), checked against seeds and periods
     seeds: list[int]
     method: str = "do-rl"
     world_args: list[str] = field(default_factory=list)  # --config/--set/--testbed for `dorl world`
     episode_timeout_s: float = 600.0
+    periods: int | None = None  # the scenario's periods T, to refuse a fault planned past them
 
 
 @dataclass
@@ -50,6 +60,9 @@ class EpisodeAccount:
     seed: int
     world: dict[str, Any] | None = None
     flown: dict[int, dict[str, Any]] = field(default_factory=dict)
+    fliers: list[int] = field(default_factory=list)  # drones able to fly as the episode started
+    missing: dict[int, dict[int, str]] = field(default_factory=dict)  # period → drone → why it did not fly
+    unreported: dict[int, str] = field(default_factory=dict)  # drones whose account did not come, and why
 
     def complete(self, drones: list[int]) -> bool:
         return self.world is not None and all(d in self.flown for d in drones)
@@ -58,14 +71,21 @@ class EpisodeAccount:
 async def swarm_fly(spec: FlySpec) -> dict[str, Any]:
     """Bring the swarm up, fly every seed, take everything down; the report."""
     sw = spec.swarm
+    plan = sw.faults if sw.faults is not None and sw.faults.faults else None
+    if plan is not None:
+        check_fly_plan(plan, len(spec.seeds), spec.periods)  # before anything starts
     keys = Keys(sw.swarm)
     creds = sw.credentials or Credentials("dorl", secrets.token_urlsafe(18))
     processes = SwarmProcesses(sw, creds)
     observer = SwarmObserver(keys)
+    # the state file lives in the scratch folder, beside the router's socket, and goes with it
+    world = WorldProcess(processes, observer, spec.world_args,
+                         os.path.join(os.path.dirname(processes.socket_path), "world-state.json"), sw.ready_timeout_s)
+    faults = FlyFaultInjector(processes, plan, world) if plan is not None else None
     try:
         await processes.start_router()
         observer.open(processes.router_socket, creds, sw.lease_ms)
-        processes.spawn_world(spec.world_args)
+        world.spawn()
         processes.spawn_agents()
         t0 = time.monotonic()
         await observer.wait_formed(sw.agents, sw.ready_timeout_s, processes.exited)
@@ -73,9 +93,17 @@ async def swarm_fly(spec: FlySpec) -> dict[str, Any]:
         startup_s = time.monotonic() - t0
         meter = processes.wire_meter()
         await asyncio.to_thread(meter.start)
-        accounts = [await _episode(observer, processes, spec, k, seed) for k, seed in enumerate(spec.seeds)]
+        accounts = []
+        for k, seed in enumerate(spec.seeds):
+            if faults is not None and k > 0:
+                # a restarted drone must see the others, and they it, before the episode it flies
+                reachable = [d for d in processes.alive_agents() if not faults.partitioned(d)]
+                await observer.wait_formed(reachable, sw.ready_timeout_s, processes.exited, fresh=True)
+            accounts.append(await _episode(observer, processes, spec, k, seed, faults))
         wire = await asyncio.to_thread(meter.wire_bytes)
     finally:
+        if faults is not None:
+            await faults.close()
         if observer.session is not None:
             for send in (lambda: observer.ctl({"cmd": "stop"}), lambda: observer.world_ctl(WorldCommand("stop"))):
                 try:
@@ -85,34 +113,88 @@ async def swarm_fly(spec: FlySpec) -> dict[str, Any]:
         processes.stop_children()
         await observer.close()
         await processes.close()
-    return _report(spec, accounts, wire, startup_s)
+    return _report(spec, accounts, wire, startup_s, faults)
+
+
+def _able(processes, faults: FlyFaultInjector | None, episode: int, agents: list[int]) -> list[int]:
+    """The drones that can fly `episode` now: running, not frozen, kept out by no fault."""
+    return [d for d in agents if _why_out(processes, faults, episode, d) is None]
+
+
+def _why_out(processes, faults: FlyFaultInjector | None, episode: int, drone: int) -> str | None:
+    """Why a drone cannot fly (now) in `episode`, or None if nothing keeps it from flying.
+
+    `processes` is this machine's `SwarmProcesses`, or a stand-in for a swarm that runs elsewhere
+    (swarm/fly_remote.py) with `exited()` only: there nothing is known of the drones' processes."""
+    held = faults.held_out(episode, drone) if faults is not None else None
+    if held is not None:
+        return held
+    if not hasattr(processes, "agent"):
+        return None
+    child = processes.agent(drone)
+    if child is None:
+        return "not started"
+    if not child.alive():
+        return f"process exited ({child.proc.poll()})"
+    if child.frozen:
+        return "frozen"
+    return None
 
 
 async def _episode(observer: SwarmObserver, processes: SwarmProcesses, spec: FlySpec, episode: int,
-                   seed: int) -> EpisodeAccount:
-    acc = EpisodeAccount(episode, seed)
-    drones = spec.swarm.agents
+                   seed: int, faults: FlyFaultInjector | None = None) -> EpisodeAccount:
+    acc = EpisodeAccount(episode, seed, fliers=_able(processes, faults, episode, spec.swarm.agents))
+
+    def waiting() -> list[int]:
+        """Whose account the episode waits for: those that flew from its start and can still report."""
+        return [d for d in acc.fliers if _why_out(processes, faults, episode, d) is None]
+
     q = observer.listen()
     try:
-        observer.world_ctl(WorldCommand("episode", episode, seed))
+        command = WorldCommand("episode", episode, seed)
+        observer.world_ctl(command)
+        if faults is not None:
+            faults.start_episode(episode, command)
         deadline = time.monotonic() + spec.episode_timeout_s
-        while not acc.complete(drones):
+        while not acc.complete(waiting()):
             left = deadline - time.monotonic()
             if left <= 0:
-                missing = [d for d in drones if d not in acc.flown]
+                silent = [d for d in waiting() if d not in acc.flown]
                 raise SwarmError(f"episode {episode} (seed {seed}) did not end within {spec.episode_timeout_s:.0f}s: "
-                                 f"world report {'in' if acc.world else 'missing'}, drones {missing[:10]} silent; "
+                                 f"world report {'in' if acc.world else 'missing'}, drones {silent[:10]} silent; "
                                  f"exited: {processes.exited()[:10]}")
+            # the 1 s wake-up also asks the processes again who is alive
             body = await next_within(q, min(left, 1.0))
             if body is None or body.get("episode") != episode:
                 continue
-            if body.get("world") and body["ev"] == "episode":
-                acc.world = body
-            elif not body.get("world") and body["ev"] == "flown" and isinstance(body.get("agent"), int):
+            if body.get("world"):
+                if body["ev"] == "episode":
+                    acc.world = body
+                elif body["ev"] == "period":
+                    _note_missing(acc, processes, faults, body)
+            elif body["ev"] == "flown" and isinstance(body.get("agent"), int):
                 acc.flown[body["agent"]] = body
+            elif body["ev"] == "period" and faults is not None and isinstance(body.get("t"), int):
+                faults.on_period(episode, body["t"])
     finally:
         observer.unlisten(q)
+    for t, drones in acc.world.get("missing", {}).items():  # the world's list is the truth; reasons as known
+        _note_missing(acc, processes, faults, {"t": int(t), "missing": drones, "reason": None})
+    acc.unreported = {d: _why_out(processes, faults, episode, d) or "no account before the episode ended"
+                      for d in spec.swarm.agents if d not in acc.flown}
+    if faults is not None:
+        await faults.end_episode(episode)
     return acc
+
+
+def _note_missing(acc: EpisodeAccount, processes: SwarmProcesses, faults: FlyFaultInjector | None,
+                  period: dict) -> None:
+    """Why each drone the world found missing from a period did not fly, as known when it closed."""
+    t, why = period.get("t"), acc.missing.setdefault(int(period.get("t", -1)), {})
+    for d in period.get("missing", []):
+        if d not in why:
+            closed = f" ({period['reason']})" if period.get("reason") else ""
+            why[d] = _why_out(processes, faults, acc.episode, d) or f"did not fly before period {t} closed{closed}"
 
 
 def _communication(accounts: list[EpisodeAccount], wire: dict[str, Any] | None) -> dict[str, Any]:
@@ -138,7 +220,8 @@ def _communication(accounts: list[EpisodeAccount], wire: dict[str, Any] | None) 
     return out
 
 
-def _report(spec: FlySpec, accounts: list[EpisodeAccount], wire, startup_s: float) -> dict[str, Any]:
+def _report(spec: FlySpec, accounts: list[EpisodeAccount], wire, startup_s: float,
+            faults: FlyFaultInjector | None = None) -> dict[str, Any]:
     per_seed = [acc.world["metrics"] for acc in accounts]
     timeouts: dict[str, int] = {}
     for acc in accounts:
@@ -151,10 +234,14 @@ def _report(spec: FlySpec, accounts: list[EpisodeAccount], wire, startup_s: floa
         "metrics": summarise_means(per_seed),
         "communication": _communication(accounts, wire),
         "episodes": [{"episode": a.episode, "seed": a.seed, "start": a.world.get("start"),
-                      "metrics": a.world["metrics"], "missing": a.world.get("missing", {}),
-                      "refused": a.world.get("refused", {})} for a in accounts],
+                      "metrics": a.world["metrics"],
+                      "missing": {str(t): {str(d): why for d, why in sorted(m.items())}
+                                  for t, m in sorted(a.missing.items()) if m},
+                      "closed_by": a.world.get("closed_by", []), "refused": a.world.get("refused", {}),
+                      "accounts": sorted(a.flown),
+                      "unreported": {str(d): why for d, why in sorted(a.unreported.items())}} for a in accounts],
         "timeouts": timeouts,
-        "faults": [],
+        "faults": [r.to_json() for r in faults.records] if faults is not None else [],
         "startup_s": startup_s,
         "drones": len(spec.swarm.agents),
     }

@@ -7,7 +7,8 @@ agent) and each agent's link can be cut (`ip link set down`), slowed or made los
 which crosses namespaces and stays off the measured links.
 
 Addresses are 10.213.X.Y inside namespaces this module creates and deletes; nothing is
-reachable from outside them. Needs root and `ip`/`tc`. `tc netem` needs CONFIG_NET_SCH_NETEM
+reachable from outside them. `join_namespaces` links two router namespaces (two sites, see
+`swarm/sites.py`) on 10.214.0.0/30, apart from every agent link. Needs root and `ip`/`tc`. `tc netem` needs CONFIG_NET_SCH_NETEM
 (`netem_available()` probes it); without it loss is made with a classic-BPF classifier and delay
 by a user-space relay (see `Topology.shape`).
 """
@@ -236,3 +237,43 @@ class Topology:
         """{agent: (bytes router → agent, bytes agent → router)} from the router-side veths."""
         by_if = iface_bytes([l.router_if for l in self.links.values()], self.router_ns)
         return {a: by_if[l.router_if] for a, l in self.links.items() if l.router_if in by_if}
+
+
+# --- links between two router namespaces (sites) ------------------------------------------------
+
+SITE_LINK_ADDRS = ("10.214.0.1", "10.214.0.2")  # the /30 of the link between two sites' routers
+
+
+@dataclass(frozen=True, slots=True)
+class SiteLink:
+    """A veth pair between two namespaces: `if_a` (address `addr_a`) in `ns_a`, `if_b` in `ns_b`."""
+
+    ns_a: str
+    if_a: str
+    addr_a: str
+    ns_b: str
+    if_b: str
+    addr_b: str
+
+    def bytes_a(self) -> tuple[int, int]:
+        """(bytes a → b, bytes b → a), from the counters of a's end: every frame, headers included."""
+        got = iface_bytes([self.if_a], self.ns_a)
+        if self.if_a not in got:
+            raise NetnsError(f"cannot read the counters of {self.if_a} in {self.ns_a}")
+        return got[self.if_a]
+
+    def delay(self, delay_ms: float) -> None:
+        """netem delay on both ends: each direction arrives `delay_ms` later (raises NetnsError
+        where the kernel has no netem; `netem_available()` says so beforehand)."""
+        for ns, dev in ((self.ns_a, self.if_a), (self.ns_b, self.if_b)):
+            _tc(["qdisc", "replace", "dev", dev, "root", "netem", "delay", f"{delay_ms}ms"], ns)
+
+
+def join_namespaces(ns_a: str, ns_b: str, if_a: str = "site-b", if_b: str = "site-a",
+                    addrs: tuple[str, str] = SITE_LINK_ADDRS) -> SiteLink:
+    """One veth pair between two existing namespaces, addressed on a /30 and up. It goes away
+    with either namespace."""
+    _ip(["link", "add", if_a, "netns", ns_a, "type", "veth", "peer", "name", if_b, "netns", ns_b])
+    _ip(["-batch", "-"], ns_a, stdin=f"addr add {addrs[0]}/30 dev {if_a}\nlink set {if_a} up\n")
+    _ip(["-batch", "-"], ns_b, stdin=f"addr add {addrs[1]}/30 dev {if_b}\nlink set {if_b} up\n")
+    return SiteLink(ns_a, if_a, addrs[0], ns_b, if_b, addrs[1])

@@ -4,7 +4,8 @@
     dorl/<swarm>/world/episode  out: EpisodeStart to every drone (envelope WORLD from "world")
     dorl/<swarm>/world/sense    queryable: a drone's Flight in (envelope WORLD from its id), its
                                 Readings or a refusal back, to that drone only
-    dorl/<swarm>/world/report   out: {"ev": "episode-started" | "period" | "episode", ...} (REPORT)
+    dorl/<swarm>/world/report   out: {"ev": "episode-started" | "period" | "episode" | "resumed", ...} (REPORT)
+    dorl/<swarm>/alive/*/*      in:  the drones' liveliness (who can still fly)
     dorl/<swarm>/world/alive/<incarnation>  liveliness token, declared last
 
 `WorldService` turns payloads into core calls and core results into puts, timers and replies; it
@@ -15,10 +16,18 @@ inside `with query:`, which finalizes it (zenoh-python 1.x sends a query's final
 when the Query is dropped; a callback returning does not drop it), so a querier never waits out
 its timeout on a query that was answered.
 
-A period closes when every drone has flown, when a flight of the next period arrives, or
-`period_timeout_s` after its first flight. Every payload is handled on its own: a bad one is
-counted by reason (logged the first times, then sparsely), answered with a refusal if it was a
-query, and the loop goes on.
+A period closes when every drone that can still fly has flown, when a flight of the next period
+arrives, or `period_timeout_s` after its first flight (in an episode resumed from the state file,
+after it opened). Who can still fly comes from the drones' liveliness: a drone whose token was
+seen and is gone — at the episode start, or since — is not waited for in that episode (a drone
+never seen is: the timeout covers it). Every payload is handled on its own: a bad one is counted
+by reason (logged the first times, then sparsely), answered with a refusal if it was a query,
+and the loop goes on.
+
+With a state file (`dorl world --state FILE`, core.py's `WorldState`) the service writes the
+core's snapshot at every episode start and period close, and each accepted flight before its
+reply goes out. At start, `resume_core` picks up the episode the file holds and `resumed()`
+reports `{"ev": "resumed", "episode", "t"}`; the period goes on when the drones ask again.
 """
 
 from __future__ import annotations
@@ -36,13 +45,14 @@ import zenoh
 from dorl_runtime.agent.commands import CTL_SENDER
 from dorl_runtime.agent.envelope import MAX_PAYLOAD, Envelope, EnvelopeRejected, Kind, open_envelope, pack_map
 from dorl_runtime.agent.keys import Keys
+from dorl_runtime.agent.membership import Membership
 from dorl_runtime.agent.process import ZenohDriver
 from dorl_runtime.agent.world_protocol import WORLD_SENDER, Flight, Readings, WorldCommand, refusal_body
 from dorl_runtime.agent.zconf import ZenohOptions, open_session
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.world import WorldError
 from dorl_runtime.logs import get_logger
-from dorl_runtime.world.core import ClosedPeriod, WorldCore, WorldCoreError
+from dorl_runtime.world.core import ClosedPeriod, WorldCore, WorldCoreError, WorldState, WorldStateError
 
 _STOP = object()
 COMM_KINDS = ("episode", "sense", "report", "ctl")
@@ -57,6 +67,7 @@ class WorldOptions:
     values: np.ndarray  # the testbed's V[t, n, s]
     period_timeout_s: float = 10.0  # after a period's first flight, close it with whoever flew
     incarnation: int = 0  # 0: from the clock at start, so a restarted world is always newer
+    state: str | None = None  # the state file: written as episodes go, resumed from at start
 
     def __post_init__(self) -> None:
         if not self.period_timeout_s > 0:
@@ -86,9 +97,12 @@ class WorldService:
     def __init__(
         self, core: WorldCore, keys: Keys, incarnation: int, *, put: Callable[[str, bytes], None],
         set_timer: Callable[[object, float], None], cancel_timer: Callable[[object], None],
-        period_timeout_s: float = 10.0,
+        period_timeout_s: float = 10.0, state: WorldState | None = None,
     ) -> None:
         self.core, self.keys, self.incarnation = core, keys, incarnation
+        self.state = state
+        self.alive = Membership()  # the drones' live incarnations, from liveliness
+        self._gone: set[int] = set()  # drones seen alive whose token has gone since
         self._put, self._set_timer, self._cancel_timer = put, set_timer, cancel_timer
         self.period_timeout_s = period_timeout_s
         self.meter = WorldMeter()  # of the current episode (reset when one starts)
@@ -96,6 +110,9 @@ class WorldService:
         self.stop_requested = False
         self._timer: tuple | None = None  # ("period", episode, t) of the open period's timeout
         self._reported: int | None = None  # the last episode whose report was sent
+        # an episode this world resumed from its state file: its drones may have flown on while no
+        # world served (and ask nothing more), so each of its periods times out from its opening
+        self._resumed: int | None = None
         self.log = get_logger("dorl.world").bind(swarm=keys.swarm)
 
     # --- inputs ---------------------------------------------------------------------------------
@@ -141,6 +158,26 @@ class WorldService:
         self._after_flights()
         return reply
 
+    def on_liveliness(self, key: str, deleted: bool) -> None:
+        """A drone's token came or went (`alive/<id>/<incarnation>`); a drone that leaves flies no
+        more in the current episode, one that comes back flies from the next."""
+        parsed = self.keys.parse_alive(key)
+        if parsed is None or not parsed[0].isdigit() or int(parsed[0]) >= MAX_DRONE_ID:
+            self.reject("bad-liveliness-key", key)
+            return
+        drone, inc = int(parsed[0]), parsed[1]
+        if not deleted:
+            if self.alive.put(str(drone), inc):
+                self._gone.discard(drone)
+            return
+        if not self.alive.delete(str(drone), inc):
+            return  # a repeated DELETE, or one of an incarnation already replaced
+        self._gone.add(drone)
+        if self.core.depart(drone):
+            st = self.core.state
+            self.log.info("drone gone", drone=drone, episode=st.episode, t=st.t)
+            self._after_flights()
+
     def on_timer(self, token) -> None:
         if token != self._timer:
             return  # a timeout of a period that has closed since
@@ -167,7 +204,7 @@ class WorldService:
             return
         before = self.core.state
         try:
-            start = self.core.start_episode(cmd.episode, cmd.seed)
+            start = self.core.start_episode(cmd.episode, cmd.seed, absent=self._gone)
         except WorldCoreError as err:
             self.meter.count(self.meter.received, "ctl", nbytes)
             self.reject("stale-episode", str(err))
@@ -177,16 +214,38 @@ class WorldService:
         self._cancel_period_timer()
         self.meter = WorldMeter()
         self.meter.count(self.meter.received, "ctl", nbytes)
+        self._persist()  # before any drone hears of it: a start that went out is on disk
         self._put_world(self.keys.world_episode, "episode", start.episode, start.to_body())
         self.report(start.episode, {
             "ev": "episode-started", "episode": start.episode, "seed": start.seed, "start": start.start,
-            "periods": start.periods, "drones": len(start.drones),
+            "periods": start.periods, "drones": len(start.drones), "absent": sorted(self._gone),
         })
         self.log.info("episode started", episode=start.episode, seed=start.seed, start=start.start)
+        self._after_flights()  # every drone gone: the episode has closed already
+
+    def resumed(self) -> None:
+        """The core was restored from the state file (`resume_core`): say so, and go on from there."""
+        self._persist()
+        st = self.core.state
+        self._resumed = st.episode
+        self.report(st.episode, {"ev": "resumed", "episode": st.episode, "t": st.t, "done": st.done,
+                                 "flown": sorted(st.flown), "departed": sorted(st.departed)})
+        self.log.info("episode resumed", episode=st.episode, t=st.t, flown=len(st.flown))
+        self._after_flights()  # an episode that had ended is reported again: its report may be lost
+
+    def _persist(self) -> None:
+        if self.state is None:
+            return
+        snapshot, entries = self.core.take_persist()
+        if snapshot is not None:
+            self.state.save(snapshot)
+        else:
+            self.state.append(entries)
 
     def _after_flights(self) -> None:
-        """Report the periods that closed, the episode if it is over, and keep the open period's
-        timeout running from its first flight."""
+        """Write the state, report the periods that closed and the episode if it is over, and keep
+        the open period's timeout running from its first flight."""
+        self._persist()
         for closed in self.core.take_closed():
             self._cancel_period_timer()
             self._report_period(closed)
@@ -196,7 +255,7 @@ class WorldService:
                 self._reported = st.episode
                 self._report_episode()
             return
-        if st.flown and self._timer is None:
+        if (st.flown or st.episode == self._resumed) and self._timer is None:
             self._timer = ("period", st.episode, st.t)
             self._set_timer(self._timer, self.period_timeout_s)
 
@@ -246,6 +305,21 @@ class WorldService:
             self.log.warning("rejected", reason=reason, detail=detail[:120], count=n)
 
 
+def resume_core(core: WorldCore, state: WorldState | None) -> bool:
+    """Restore a fresh core from the state file, if there is one; WorldStateError (a WorldError)
+    naming the file when it cannot be resumed."""
+    if state is None:
+        return False
+    loaded = state.load()
+    if loaded is None:
+        return False
+    try:
+        core.restore(*loaded)
+    except WorldStateError as err:
+        raise WorldStateError(f"{state.path}: {err}") from None
+    return True
+
+
 def check_start_fits(core: WorldCore) -> None:
     """Refuse, at start, a map whose EpisodeStart no drone could open (its envelope limit)."""
     K, N, S = core.world_shape
@@ -270,6 +344,17 @@ def _sample_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, channe
     return callback
 
 
+def _liveliness_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
+    def callback(sample) -> None:
+        try:
+            loop.call_soon_threadsafe(queue.put_nowait, ("alive", str(sample.key_expr),
+                                                         sample.kind == zenoh.SampleKind.DELETE))
+        except RuntimeError:  # the loop is closed: the service is shutting down
+            pass
+
+    return callback
+
+
 def _query_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
     def callback(query) -> None:
         try:
@@ -286,6 +371,8 @@ async def run_world(opts: WorldOptions) -> int:
     keys = Keys(opts.swarm)
     core = WorldCore(opts.cfg, opts.values)
     check_start_fits(core)
+    state = WorldState(opts.state) if opts.state is not None else None
+    resumed = resume_core(core, state)  # before joining: a state that cannot be resumed is refused
     incarnation = opts.incarnation or time.time_ns() // 1000
     loop = asyncio.get_running_loop()
     queue: asyncio.Queue = asyncio.Queue()
@@ -296,11 +383,16 @@ async def run_world(opts: WorldOptions) -> int:
         driver = ZenohDriver(session, loop, queue)
         service = WorldService(
             core, keys, incarnation, put=driver.put, set_timer=driver.set_timer,
-            cancel_timer=driver.cancel_timer, period_timeout_s=opts.period_timeout_s,
+            cancel_timer=driver.cancel_timer, period_timeout_s=opts.period_timeout_s, state=state,
         )
         declared = []
         try:
+            if resumed:
+                service.resumed()
             declared.append(session.declare_subscriber(keys.world_ctl, _sample_bridge(loop, queue, "ctl")))
+            # before the queryable: a drone's flight is answered only once its departure would be seen
+            declared.append(session.liveliness().declare_subscriber(
+                keys.alive_all, _liveliness_bridge(loop, queue), history=True))
             declared.append(session.declare_queryable(keys.world_sense, _query_bridge(loop, queue)))
             # The token last, after the queryable exists: whoever sees the world alive can fly.
             declared.append(session.liveliness().declare_token(keys.world_alive(incarnation)))
@@ -332,6 +424,8 @@ async def _serve(service: WorldService, keys: Keys, queue: asyncio.Queue, log) -
         try:
             if kind == "ctl":
                 service.on_ctl(item[1])
+            elif kind == "alive":
+                service.on_liveliness(item[1], item[2])
             elif kind == "timer":
                 service.on_timer(item[1])
         except Exception:  # our own bug on one item: log it loudly, count it, keep serving

@@ -1,0 +1,452 @@
+"""The learner service over Zenoh: drones' transitions in, versioned weights out.
+
+    dorl/<swarm>/learn/transition/*  in:  a drone's Transition (envelope LEARN from the drone's id)
+    dorl/<swarm>/learn/weights       out: Weights version v after update v (envelope LEARN from "learner")
+    dorl/<swarm>/learn/latest        queryable: the newest Weights (late joiners, restarted drones)
+    dorl/<swarm>/learn/report        out: {"ev": "weights" | "done", version, episode, counts} (REPORT)
+    dorl/<swarm>/learn/alive/<incarnation>  liveliness token, declared last
+    dorl/<swarm>/world/report        in, with `world_metrics` (a simulation): the world's ground
+                                     truth of each episode, logged in train.csv as `dorl train` does
+
+It wraps the in-process trainer (`coordinator.trainer.Trainer`) unchanged: the same
+LearnerConfig, run folder, train.csv and eval.csv (its evaluator flies the eval split in
+process, as `dorl train`'s does), checkpoint.pt written atomically, policy.npz, and `resume`
+from the checkpoint after a crash. Only the rollout comes from elsewhere: the episodes the
+swarm flew, assembled from transitions (`assembly.py`) and replayed through the torch networks
+(`coordinator.replay`) into the rollout `dorl train` would have collected. Version 0 is the
+actor before any update; version v is published after update v (a resumed run starts from the
+checkpoint's update count).
+
+`LearnerService` holds no Zenoh object: payloads in, puts out, so its tests drive it in memory.
+An update (replay, PPO, logs, evaluation, checkpoint) runs on a worker thread while the loop goes
+on taking transitions and answering learn/latest; one update at a time. `run_learner` is the
+driver. On SIGTERM it lets a running update finish, checkpoints and leaves.
+
+Memory is bounded twice: samples waiting for the loop at `INBOX_BYTES` (16 MiB; beyond it they
+are dropped and counted "queue-full"), buffered episodes at `buffer_bytes` (64 MiB by default,
+`--buffer-mb`; assembly.py). Everything refused or dropped is in every report's counts.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from dorl_runtime.agent.envelope import Envelope, EnvelopeRejected, Kind, open_envelope, pack_map, unpack_map
+from dorl_runtime.agent.keys import Keys
+from dorl_runtime.agent.learning_protocol import LEARNER_SENDER, Transition, Weights
+from dorl_runtime.agent.world_protocol import WORLD_SENDER
+from dorl_runtime.agent.zconf import ZenohOptions, open_session
+from dorl_runtime.config import ScenarioConfig
+from dorl_runtime.coordinator.do_rl_trainer import policy_meta
+from dorl_runtime.coordinator.evaluators import PolicyEvaluator
+from dorl_runtime.coordinator.learner_config import LearnerConfig
+from dorl_runtime.coordinator.replay import replay_rollout
+from dorl_runtime.coordinator.trainer import Trainer
+from dorl_runtime.env.grid import N_ACTIONS
+from dorl_runtime.env.observation import observation_dim
+from dorl_runtime.env.vecenv import SelectorFactory, WorldVecEnv
+from dorl_runtime.learner.assembly import Batch, EpisodeAssembler, SwarmShape
+from dorl_runtime.logs import get_logger
+
+_STOP = object()
+TICK_S = 1.0  # how often open episodes are checked for their close timeout
+INBOX_BYTES = 16 << 20  # samples waiting for the loop (~20 000 transitions of the default map)
+SWARM_SELECTOR = "epos"  # a swarm's drones choose their plans by EPOS over their tree
+
+
+class SwarmEpisodes:
+    """What the trainer asks of an environment, for episodes a swarm flies: their shape and
+    description. The trainer never steps it — `LearnerService` hands it rollouts rebuilt from
+    the swarm's transitions (`Trainer.learn`) — so `reset` and `step` refuse.
+
+    `describe()` is that of the `WorldVecEnv` `dorl train` trains on (the training split, plans
+    chosen by EPOS), so checkpoints of either resume in the other."""
+
+    def __init__(self, cfg: ScenarioConfig, envs: int) -> None:
+        self.cfg = cfg.model_copy(update={"split": "train"})
+        self.num_envs = envs
+        self.n_agents = cfg.drones
+        self.obs_dim = observation_dim(cfg.stations, cfg.grid.cells)
+        self.n_actions = N_ACTIONS
+        self.horizon = cfg.periods
+
+    def describe(self) -> dict[str, Any]:
+        return {"env": "do-rl-world", "scenario": self.cfg.model_dump(mode="json", exclude_computed_fields=True),
+                "selector": SWARM_SELECTOR, "random_destinations": False}
+
+    def reset(self, seeds) -> np.ndarray:
+        raise RuntimeError("a swarm flies these episodes: the learner replays their transitions (Trainer.learn)")
+
+    def step(self, actions):
+        raise RuntimeError("a swarm flies these episodes: the learner replays their transitions (Trainer.learn)")
+
+    def close(self) -> None:
+        """Nothing to release: no worlds live here."""
+
+
+def build_learner_trainer(scenario: ScenarioConfig, learner: LearnerConfig, values: np.ndarray,
+                          selector: SelectorFactory, out_dir: str | Path, resume: bool = False,
+                          tensorboard: bool = True) -> Trainer:
+    """The trainer of `dorl train --method do-rl` on the same run folder, for transitions from a
+    swarm: its evaluator flies the eval split in process with `selector` (EPOS, as the swarm)."""
+    env = SwarmEpisodes(scenario, learner.envs)
+    evaluator = None
+    if learner.eval_interval:
+        eval_cfg = scenario.model_copy(update={"split": "eval"})
+        eval_env = WorldVecEnv(eval_cfg, values, min(learner.eval_episodes, learner.envs), selector, learner.workers)
+        evaluator = PolicyEvaluator(eval_env, learner.eval_episodes)
+    try:
+        make = Trainer.resume if resume else Trainer
+        trainer = make(env, learner, out_dir, evaluator, policy_meta(scenario), tensorboard)
+    except BaseException:
+        if evaluator is not None:
+            evaluator.close()
+        raise
+    trainer.closers.append(evaluator.close if evaluator else (lambda: None))
+    return trainer
+
+
+@dataclass
+class Update:
+    """What one update did, for the loop to publish."""
+
+    version: int
+    episode: int
+    payload: bytes  # the weights envelope
+    batch: Batch
+    seconds: float
+
+
+@dataclass
+class LearnerService:
+    """The trainer and the transition buffer; payloads in, puts out (no Zenoh, no clock)."""
+
+    trainer: Trainer
+    keys: Keys
+    incarnation: int
+    put: Callable[[str, bytes], None]
+    mode: str = "async"
+    buffer_bytes: int = 64 << 20
+    close_after_s: float = 30.0
+    world_metrics: bool = False
+    rejected: Counter = field(default_factory=Counter)  # transitions refused before the buffer
+    latest: bytes = b""  # the newest weights envelope (learn/latest's answer)
+    busy: bool = False  # an update is running on its thread
+    _start: float = field(default_factory=time.perf_counter)
+
+    def __post_init__(self) -> None:
+        t = self.trainer
+        shape = SwarmShape(t.env.n_agents, t.env.horizon, t.env.obs_dim, t.env.n_actions)
+        self.assembler = EpisodeAssembler(shape, self.mode, t.cfg.max_staleness, self.buffer_bytes,
+                                          self.close_after_s, self.world_metrics, version=t.update_index,
+                                          first_episode=t.episode)
+        self.log = get_logger("dorl.learner").bind(swarm=self.keys.swarm)
+
+    @property
+    def version(self) -> int:
+        return self.trainer.update_index
+
+    @property
+    def done(self) -> bool:
+        return self.trainer.episode >= self.trainer.cfg.episodes
+
+    def next_size(self) -> int:
+        """Episodes in the next update: the trainer's envs, or what is left of the run."""
+        cfg = self.trainer.cfg
+        return max(1, min(cfg.envs, cfg.episodes - self.trainer.episode))
+
+    # --- start ----------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """run.json, the untrained policy's evaluation, and the current version published."""
+        self.trainer.begin()
+        self._publish(self._weights_payload())
+        self.report({"ev": "weights", "episodes": [], "acted_with": [], "seconds": 0.0})
+        if self.done:
+            self.report({"ev": "done"})
+
+    def _weights_payload(self) -> bytes:
+        w = Weights.of(self.version, self.trainer.policy())
+        return Envelope(self.keys.swarm, Kind.LEARN, LEARNER_SENDER, self.incarnation, self.version, 0, "", -1,
+                        w.to_body()).encode()
+
+    # --- inputs ---------------------------------------------------------------------------------
+
+    def on_transition(self, key: str, payload: bytes, now: float) -> None:
+        """A sample on learn/transition/<drone>; refused ones are counted, remote input never raises."""
+        try:
+            env = open_envelope(payload, self.keys.swarm)
+            if env.kind is not Kind.LEARN or key != self.keys.learn_transition(env.sender):
+                raise EnvelopeRejected("unknown-sender", f"{env.kind.name} from {env.sender[:20]!r} on {key[-40:]}")
+            sh = self.assembler.shape
+            tr = Transition.from_body(env.body, sh.obs_dim, sh.n_actions)
+            if self.done:
+                raise EnvelopeRejected("run-over", f"episode {tr.episode}: the run has its {self.trainer.cfg.episodes}")
+        except EnvelopeRejected as rej:
+            self._refused(rej)
+            return
+        try:
+            self.assembler.add(env.sender, tr, now, self.next_size())
+        except EnvelopeRejected as rej:  # counted by the assembler
+            self._log_refusal(rej, self.assembler.counts[rej.reason])
+
+    def on_world_report(self, payload: bytes) -> None:
+        """A sample on world/report: the ground truth of an episode the swarm flew."""
+        try:
+            env = open_envelope(payload, self.keys.swarm)
+            if env.kind is not Kind.REPORT or env.sender != WORLD_SENDER:
+                raise EnvelopeRejected("bad-sender", f"{env.kind.name} from {env.sender[:20]!r} on world/report")
+            body = unpack_map(env.body, {"ev": str})
+        except EnvelopeRejected as rej:
+            self._refused(rej)
+            return
+        if body["ev"] == "episode":
+            self.assembler.on_world_episode(body)
+
+    def _refused(self, rej: EnvelopeRejected) -> None:
+        self.rejected[rej.reason] += 1
+        self._log_refusal(rej, self.rejected[rej.reason])
+
+    def _log_refusal(self, rej: EnvelopeRejected, n: int) -> None:
+        if n <= 3 or n % 1000 == 0:  # every reason the first times, then sparsely: no log floods
+            self.log.warning("transition refused", reason=rej.reason, detail=rej.detail[:120], count=n)
+
+    # --- updates --------------------------------------------------------------------------------
+
+    def ready_batch(self, now: float) -> Batch | None:
+        """The next update's episodes, when they are all in and no update runs."""
+        if self.busy or self.done:
+            return None
+        return self.assembler.take_batch(self.next_size(), now)
+
+    def learn(self, batch: Batch) -> Update:
+        """One update on the batch's episodes: replay, PPO, train.csv, evaluation and checkpoint
+        when due, the new version's weights. Runs on a worker thread; touches only the trainer."""
+        t0 = time.perf_counter()
+        tr = self.trainer
+        critic = None if tr.learner.critic_after_rollout() else tr.learner.critic
+        ro = replay_rollout(tr.learner.actor, critic, batch.obs, batch.actions, batch.rewards, batch.dones,
+                            batch.mask, batch.infos)
+        before = tr.episode
+        row = tr.learn(ro, time.perf_counter() - t0)
+        tr.record(row, before, self._start)
+        return Update(self.version, tr.episode, self._weights_payload(), batch, time.perf_counter() - t0)
+
+    def published(self, update: Update) -> None:
+        """After an update: its weights out, the buffer told the newest version, the report."""
+        self._publish(update.payload)
+        self.assembler.version = update.version
+        b = update.batch
+        self.log.info("update", version=update.version, episode=update.episode, episodes=list(b.episodes),
+                      masked=b.masked, seconds=round(update.seconds, 3))
+        self.report({"ev": "weights", "episodes": list(b.episodes), "acted_with": list(b.versions),
+                     "seconds": update.seconds})
+        if self.done:
+            self.report({"ev": "done"})
+
+    def _publish(self, payload: bytes) -> None:
+        self.latest = payload
+        self.put(self.keys.learn_weights, payload)
+
+    def stop(self) -> None:
+        """Leaving: a checkpoint of the updates made since the last one (as `dorl train`'s Ctrl-C)."""
+        if self.trainer.update_index > 0:
+            self.trainer.save_checkpoint()
+
+    # --- reports --------------------------------------------------------------------------------
+
+    def counts(self) -> dict[str, Any]:
+        c = self.assembler.counts
+        drops = ("stale", "episodes-empty", "masked")
+        refused = Counter(self.rejected)
+        refused.update({k: v for k, v in c.items() if k not in drops})
+        return {"refused": dict(refused), "stale": c["stale"], "masked": c["masked"],
+                "episodes_empty": c["episodes-empty"]}
+
+    def report(self, body: dict[str, Any]) -> None:
+        body = {**body, "version": self.version, "episode": self.trainer.episode,
+                "updates": self.trainer.update_index, **self.counts()}
+        env = Envelope(self.keys.swarm, Kind.REPORT, LEARNER_SENDER, self.incarnation, self.version, 0, "", -1,
+                       pack_map(body))
+        self.put(self.keys.learn_report, env.encode())
+
+
+# --- the Zenoh driver ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class LearnerOptions:
+    swarm: str
+    zenoh: ZenohOptions
+    scenario: ScenarioConfig
+    learner: LearnerConfig
+    values: np.ndarray  # the testbed's V (the evaluator's eval split)
+    selector: SelectorFactory  # the evaluator's plan selector (EPOS, as the swarm's)
+    out: Path
+    resume: bool = False
+    mode: str = "async"
+    buffer_bytes: int = 64 << 20
+    close_after_s: float = 30.0
+    world_metrics: bool = False
+    tensorboard: bool = True
+    incarnation: int = 0  # 0: from the clock at start, so a restarted learner is always newer
+
+
+class _Inbox:
+    """The loop's queue of samples, bounded in bytes: Zenoh's threads put (the callback copies the
+    payload and counts it, nothing more), the loop takes. Beyond `max_bytes` waiting, a sample is
+    dropped and counted ("queue-full"): a flood must not grow the learner without bound while an
+    update holds its cores."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, max_bytes: int) -> None:
+        self.loop, self.queue, self.max_bytes = loop, queue, max_bytes
+        self.waiting = 0
+        self.dropped = 0
+        self._lock = threading.Lock()
+
+    def bridge(self, channel: str):
+        def callback(sample) -> None:
+            payload = bytes(sample.payload.to_bytes())
+            with self._lock:
+                if self.waiting + len(payload) > self.max_bytes:
+                    self.dropped += 1
+                    return
+                self.waiting += len(payload)
+            try:
+                self.loop.call_soon_threadsafe(self.queue.put_nowait, (channel, str(sample.key_expr), payload))
+            except RuntimeError:  # the loop is closed: the service is shutting down
+                pass
+
+        return callback
+
+    def taken(self, payload: bytes) -> None:
+        with self._lock:
+            self.waiting -= len(payload)
+
+
+def _query_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
+    def callback(query) -> None:
+        try:
+            loop.call_soon_threadsafe(queue.put_nowait, ("latest", "", query))
+        except RuntimeError:  # the loop is closed: finalize the query so its querier is not kept waiting
+            query.drop()
+
+    return callback
+
+
+async def run_learner(opts: LearnerOptions) -> int:
+    log = get_logger("dorl.learner").bind(swarm=opts.swarm)
+    keys = Keys(opts.swarm)
+    trainer = build_learner_trainer(opts.scenario, opts.learner, opts.values, opts.selector, opts.out,
+                                    opts.resume, opts.tensorboard)
+    incarnation = opts.incarnation or time.time_ns() // 1000
+    loop = asyncio.get_running_loop()
+    queue: asyncio.Queue = asyncio.Queue()
+    inbox = _Inbox(loop, queue, INBOX_BYTES)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, queue.put_nowait, _STOP)
+    try:
+        with open_session(opts.zenoh) as session:
+            cc = zenoh.CongestionControl.BLOCK
+
+            def put(key: str, payload: bytes) -> None:
+                session.put(key, payload, congestion_control=cc)
+
+            service = LearnerService(trainer, keys, incarnation, put, opts.mode, opts.buffer_bytes,
+                                     opts.close_after_s, opts.world_metrics)
+            declared = []
+            try:
+                declared.append(session.declare_subscriber(keys.learn_transition_all, inbox.bridge("transition")))
+                if opts.world_metrics:
+                    declared.append(session.declare_subscriber(keys.world_report, inbox.bridge("world")))
+                service.start()
+                declared.append(session.declare_queryable(keys.learn_latest, _query_bridge(loop, queue)))
+                # The token last, once version `service.version` is out: whoever sees us alive can fetch it.
+                declared.append(session.liveliness().declare_token(keys.learn_alive(incarnation)))
+                log.info("learner up", incarnation=incarnation, mode=opts.mode, version=service.version,
+                         episode=trainer.episode, episodes=opts.learner.episodes, out=str(opts.out))
+                await _serve(service, keys, queue, inbox, loop, log)
+            finally:
+                _drop_waiting_queries(queue)
+                for d in reversed(declared):
+                    try:
+                        d.undeclare()
+                    except Exception as err:  # the session may already be gone; we are leaving anyway
+                        log.debug("undeclare failed", error=str(err))
+    finally:
+        trainer.close()
+    log.info("learner stopped", version=service.version, episode=trainer.episode, **service.counts())
+    return 0
+
+
+async def _serve(service: LearnerService, keys: Keys, queue: asyncio.Queue, inbox: _Inbox, loop, log) -> None:
+    running: asyncio.Future | None = None
+    tick = loop.call_later(TICK_S, queue.put_nowait, ("tick", "", b""))
+    try:
+        while True:
+            item = await queue.get()
+            if item is _STOP:
+                break
+            kind = item[0]
+            if kind in ("transition", "world"):
+                inbox.taken(item[2])
+                if inbox.dropped:
+                    service.rejected["queue-full"] = inbox.dropped
+            try:
+                if kind == "transition":
+                    service.on_transition(item[1], item[2], time.monotonic())
+                elif kind == "world":
+                    service.on_world_report(item[2])
+                elif kind == "latest":
+                    _answer(service, keys, item[2])
+                elif kind == "tick":
+                    tick = loop.call_later(TICK_S, queue.put_nowait, ("tick", "", b""))
+                elif kind == "updated":
+                    running = None
+                    service.busy = False
+                    service.published(item[2].result())
+                batch = service.ready_batch(time.monotonic())
+                if batch is not None:
+                    service.busy = True
+                    running = asyncio.ensure_future(asyncio.to_thread(service.learn, batch))
+                    running.add_done_callback(lambda fut: queue.put_nowait(("updated", "", fut)))
+            except Exception:  # our own bug on one item: log it loudly, count it, keep serving
+                service.rejected["internal-error"] += 1
+                log.exception("internal error while handling an item", kind=kind)
+    finally:
+        tick.cancel()
+        if running is not None:  # let the update finish: it holds the trainer mid-step
+            service.trainer.request_stop()
+            try:
+                service.published(await running)
+            except Exception:
+                log.exception("the last update failed")
+        service.stop()
+
+
+def _answer(service: LearnerService, keys: Keys, query) -> None:
+    """Reply to one learn/latest query with the newest weights, and finalize it."""
+    with query:
+        try:
+            query.reply(keys.learn_latest, service.latest)
+        except zenoh.ZError as err:  # the querier is gone (timed out, or left): nothing to answer
+            service.rejected["reply-failed"] += 1
+            service.log.debug("reply failed", error=str(err))
+
+
+def _drop_waiting_queries(queue: asyncio.Queue) -> None:
+    while not queue.empty():
+        item = queue.get_nowait()
+        if item is not _STOP and item[0] == "latest":
+            item[2].drop()
