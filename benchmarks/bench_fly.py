@@ -340,7 +340,7 @@ def memory_row(r: FlyRun) -> dict:
     return out
 
 
-def import_rss(steps: tuple[str, ...] = ("numpy", "zenoh", "msgpack", "dorl_runtime.logs", "scipy.optimize",
+def import_rss(steps: tuple[str, ...] = ("numpy", "zenoh", "msgpack", "dorl_runtime.logs",
                                         "dorl_runtime.agent.runtime", "dorl_runtime.agent.drone",
                                         "dorl_runtime.agent.flight", "dorl_runtime.agent.process")) -> list:
     """Resident memory after each import of a drone's, in the order the heavy ones load: where the
