@@ -38,9 +38,9 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-import msgpack
 import numpy as np
 
+from dorl_runtime.agent.body_fields import int_field, pack_body, unpack_body
 from dorl_runtime.agent.envelope import EnvelopeRejected
 from dorl_runtime.policy.numpy_policy import NumpyPolicy, PolicyFileError
 
@@ -53,25 +53,7 @@ OBS_DTYPE = "<f4"
 
 
 def _unpack(body: bytes, what: str, max_bin: int) -> dict:
-    try:
-        obj = msgpack.unpackb(body, raw=False, strict_map_key=False, max_bin_len=max_bin,
-                              max_str_len=1 << 20, max_array_len=4096, max_map_len=64)
-    except Exception as err:  # garbage raises many msgpack error types; all mean "not a message"
-        raise EnvelopeRejected("bad-body", f"{what}: {type(err).__name__}") from None
-    if not isinstance(obj, dict):
-        raise EnvelopeRejected("bad-body", f"{what}: not a map")
-    return obj
-
-
-def _int(obj: dict, name: str, what: str, lo: int = 0, hi: int = 2**63 - 1) -> int:
-    v = obj.get(name)
-    if type(v) is not int or not lo <= v <= hi:
-        raise EnvelopeRejected("bad-body", f"{what}.{name}={v!r:.30}")
-    return v
-
-
-def _pack(obj: dict) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
+    return unpack_body(body, what, max_bin=max_bin, max_array=4096, max_map=64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,7 +71,7 @@ class Transition:
     done: bool  # t was the episode's last period
 
     def to_body(self) -> bytes:
-        return _pack({
+        return pack_body({
             "episode": self.episode, "seed": self.seed, "t": self.t, "drone": self.drone,
             "version": self.version, "obs": np.ascontiguousarray(self.obs, dtype=OBS_DTYPE).tobytes(),
             "action": int(self.action), "reward": float(self.reward), "done": bool(self.done),
@@ -117,9 +99,9 @@ class Transition:
         if type(done) is not bool:
             raise EnvelopeRejected("bad-body", f"{w}.done={done!r:.30}")
         return cls(
-            episode=_int(obj, "episode", w), seed=_int(obj, "seed", w, 0, 2**32 - 1), t=_int(obj, "t", w),
-            drone=_int(obj, "drone", w, 0, 10**9 - 1), version=_int(obj, "version", w),
-            obs=obs.astype(np.float32), action=_int(obj, "action", w, 0, n_actions - 1), reward=reward, done=done,
+            episode=int_field(obj, "episode", w), seed=int_field(obj, "seed", w, 0, 2**32 - 1), t=int_field(obj, "t", w),
+            drone=int_field(obj, "drone", w, 0, 10**9 - 1), version=int_field(obj, "version", w),
+            obs=obs.astype(np.float32), action=int_field(obj, "action", w, 0, n_actions - 1), reward=reward, done=done,
         )
 
 
@@ -157,7 +139,7 @@ class Weights:
 
     def to_body(self) -> bytes:
         names = sorted(self.arrays)
-        return _pack({
+        return pack_body({
             "version": self.version, "names": names,
             "shapes": [list(np.shape(self.arrays[n])) for n in names],
             "data": [np.ascontiguousarray(self.arrays[n], dtype=WEIGHTS_DTYPE).tobytes() for n in names],
@@ -170,7 +152,7 @@ class Weights:
         needs (`NumpyPolicy`'s validation), and a version above `newer_than`."""
         w = "weights"
         obj = _unpack(body, w, MAX_WEIGHTS_PAYLOAD)
-        version = _int(obj, "version", w)
+        version = int_field(obj, "version", w)
         if version <= newer_than:
             raise EnvelopeRejected("stale-version", f"{w} version {version}, {newer_than} already held")
         names, shapes, data, meta, digest = (obj.get(k) for k in ("names", "shapes", "data", "meta", "digest"))

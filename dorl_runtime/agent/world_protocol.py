@@ -27,9 +27,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import msgpack
 import numpy as np
 
+from dorl_runtime.agent.body_fields import (
+    array_field, float_field, int_field, ints_field, pack_body, unpack_body,
+)
 from dorl_runtime.agent.envelope import EnvelopeRejected
 
 WORLD_SENDER = "world"  # the envelope sender of everything the world service sends
@@ -37,51 +39,7 @@ MAX_CELL_MINUTES = 1 << 20  # N·S of the largest grid accepted (a 64×64 grid o
 
 
 def _unpack(body: bytes, what: str) -> dict:
-    try:
-        obj = msgpack.unpackb(body, raw=False, strict_map_key=False, max_bin_len=64 << 20)
-    except Exception as err:  # garbage raises many msgpack error types; all mean "not a message"
-        raise EnvelopeRejected("bad-body", f"{what}: {type(err).__name__}") from None
-    if not isinstance(obj, dict):
-        raise EnvelopeRejected("bad-body", f"{what}: not a map")
-    return obj
-
-
-def _int(obj: dict, name: str, what: str, lo: int = 0, hi: int = 2**63 - 1) -> int:
-    v = obj.get(name)
-    if type(v) is not int or not lo <= v <= hi:
-        raise EnvelopeRejected("bad-body", f"{what}.{name}={v!r:.30}")
-    return v
-
-
-def _float(obj: dict, name: str, what: str) -> float:
-    v = obj.get(name)
-    if type(v) not in (int, float) or not np.isfinite(v):
-        raise EnvelopeRejected("bad-body", f"{what}.{name}={v!r:.30}")
-    return float(v)
-
-
-def _array(obj: dict, name: str, what: str, dtype: str, count: int | None = None) -> np.ndarray:
-    raw = obj.get(name)
-    size = np.dtype(dtype).itemsize
-    if not isinstance(raw, bytes) or len(raw) % size:
-        raise EnvelopeRejected("bad-body", f"{what}.{name}: not {dtype} bytes")
-    arr = np.frombuffer(raw, dtype=dtype)
-    if count is not None and arr.size != count:
-        raise EnvelopeRejected("bad-body", f"{what}.{name}: {arr.size} values, expected {count}")
-    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
-        raise EnvelopeRejected("bad-body", f"{what}.{name}: NaN or infinite values")
-    return arr
-
-
-def _ints(obj: dict, name: str, what: str, limit: int = 4096) -> tuple[int, ...]:
-    v = obj.get(name)
-    if not isinstance(v, list) or len(v) > limit or not all(type(x) is int and x >= 0 for x in v):
-        raise EnvelopeRejected("bad-body", f"{what}.{name}: not a list of non-negative integers")
-    return tuple(v)
-
-
-def _pack(obj: dict) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
+    return unpack_body(body, what, max_bin=64 << 20)
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,7 +54,7 @@ class EpisodeStart:
 
     def to_body(self) -> bytes:
         K, N, S = self.history.shape
-        return _pack({
+        return pack_body({
             "episode": self.episode, "seed": self.seed, "start": self.start, "periods": self.periods,
             "drones": list(self.drones), "shape": [K, N, S],
             "history": np.ascontiguousarray(self.history, dtype="<f8").tobytes(),
@@ -113,10 +71,10 @@ class EpisodeStart:
             raise EnvelopeRejected("bad-body", f"{w}.shape={shape!r:.40}")
         K, N, S = shape
         return cls(
-            episode=_int(obj, "episode", w), seed=_int(obj, "seed", w), start=_int(obj, "start", w),
-            periods=_int(obj, "periods", w, 1, 10_000), drones=_ints(obj, "drones", w),
-            history=_array(obj, "history", w, "<f8", K * N * S).reshape(K, N, S),
-            coef=_array(obj, "coef", w, "<f8", N * (K + 1)).reshape(N, K + 1),
+            episode=int_field(obj, "episode", w), seed=int_field(obj, "seed", w), start=int_field(obj, "start", w),
+            periods=int_field(obj, "periods", w, 1, 10_000), drones=ints_field(obj, "drones", w),
+            history=array_field(obj, "history", w, "<f8", K * N * S).reshape(K, N, S),
+            coef=array_field(obj, "coef", w, "<f8", N * (K + 1)).reshape(N, K + 1),
         )
 
 
@@ -133,7 +91,7 @@ class Flight:
     visits: np.ndarray  # int64 cells visited, in order
 
     def to_body(self) -> bytes:
-        return _pack({
+        return pack_body({
             "episode": self.episode, "t": self.t, "origin": self.origin, "dest": self.dest,
             "cost": float(self.cost),
             "ones": np.ascontiguousarray(self.ones, dtype="<i4").tobytes(),
@@ -144,13 +102,13 @@ class Flight:
     def from_body(cls, body: bytes) -> Flight:
         w = "flight"
         obj = _unpack(body, w)
-        ones = _array(obj, "ones", w, "<i4")
-        visits = _array(obj, "visits", w, "<i8")
+        ones = array_field(obj, "ones", w, "<i4")
+        visits = array_field(obj, "visits", w, "<i8")
         if ones.size > MAX_CELL_MINUTES or visits.size > 4096:
             raise EnvelopeRejected("bad-body", f"{w}: too many cell-minutes or visits")
         return cls(
-            episode=_int(obj, "episode", w), t=_int(obj, "t", w), origin=_int(obj, "origin", w),
-            dest=_int(obj, "dest", w), cost=_float(obj, "cost", w), ones=ones, visits=visits,
+            episode=int_field(obj, "episode", w), t=int_field(obj, "t", w), origin=int_field(obj, "origin", w),
+            dest=int_field(obj, "dest", w), cost=float_field(obj, "cost", w), ones=ones, visits=visits,
         )
 
 
@@ -161,7 +119,7 @@ class Readings:
     values: np.ndarray  # float64, one per cell-minute of the flight, in its order
 
     def to_body(self) -> bytes:
-        return _pack({"episode": self.episode, "t": self.t,
+        return pack_body({"episode": self.episode, "t": self.t,
                       "values": np.ascontiguousarray(self.values, dtype="<f8").tobytes()})
 
     @classmethod
@@ -170,13 +128,13 @@ class Readings:
         obj = _unpack(body, w)
         if "reason" in obj:
             raise EnvelopeRejected("world-refused", str(obj.get("reason"))[:120])
-        return cls(_int(obj, "episode", w), _int(obj, "t", w), _array(obj, "values", w, "<f8"))
+        return cls(int_field(obj, "episode", w), int_field(obj, "t", w), array_field(obj, "values", w, "<f8"))
 
 
 def refusal_body(episode: int, t: int, reason: str) -> bytes:
     """The world's reply to a flight it does not accept (`Readings.from_body` raises it as
     `EnvelopeRejected("world-refused", reason)`)."""
-    return _pack({"episode": episode, "t": t, "reason": reason[:200]})
+    return pack_body({"episode": episode, "t": t, "reason": reason[:200]})
 
 
 @dataclass(frozen=True)
@@ -186,7 +144,7 @@ class WorldCommand:
     seed: int = 0
 
     def to_body(self) -> bytes:
-        return _pack({"cmd": self.cmd, "episode": self.episode, "seed": self.seed})
+        return pack_body({"cmd": self.cmd, "episode": self.episode, "seed": self.seed})
 
     @classmethod
     def from_body(cls, body: bytes) -> WorldCommand:
@@ -197,4 +155,4 @@ class WorldCommand:
             return cls("stop")
         if cmd != "episode":
             raise EnvelopeRejected("bad-body", f"{w}.cmd={cmd!r:.20}")
-        return cls("episode", _int(obj, "episode", w), _int(obj, "seed", w, 0, 2**32 - 1))
+        return cls("episode", int_field(obj, "episode", w), int_field(obj, "seed", w, 0, 2**32 - 1))
