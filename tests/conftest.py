@@ -19,6 +19,7 @@ import pytest
 SWARM_GROUP = "swarm"
 SWARM_MODULES = {
     "test_agent_process.py",
+    "test_flight_rejoin.py",
     "test_learner_service.py",
     "test_swarm_cli.py",
     "test_swarm_deploy.py",
@@ -28,6 +29,7 @@ SWARM_MODULES = {
     "test_swarm_netns.py",
     "test_swarm_run.py",
     "test_swarm_train.py",
+    "test_swarm_train_faults.py",
     "test_swarm_sites.py",
     "test_world_service.py",
     "test_zenoh_auth.py",

@@ -4,6 +4,7 @@ view agreement of several runtimes joined by an in-memory bus (no network, no cl
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 import random
 
 import msgpack
@@ -356,3 +357,80 @@ def test_minority_does_not_carry_on_alone(dataset):
     assert bus.rts[0].state.isolated
     bus.pump()
     assert any(r["ev"] == "isolated" and r["agent"] == 0 for r in bus.reports)
+
+
+# --- a departure at a run's start: every agent that starts the run agrees on its view -----------------
+
+
+def _start(rt: AgentRuntime, cfg: EposConfig, run: int = 0) -> None:
+    rt.start_run(run, replace(cfg, timeout=1.0))
+
+
+def _race(dataset, cfg: EposConfig, before: list[int], after: list[int], victim: int = 4) -> Bus:
+    """`before` start the run with the victim still in it, then it leaves; `after` learn of the
+    departure first and start the run without it; then `before` learn of it too."""
+    bus = _bus(dataset, n=victim + 1)
+    for a in before:
+        _start(bus.rts[a], cfg)
+    bus.pump(limit=5)  # some of the first view's traffic is in flight
+    bus.dead.add(victim)
+    for a in after:
+        bus.rts[a].on_liveliness(bus.keys.alive(str(victim), 1), True)
+        _start(bus.rts[a], cfg)
+    bus.pump(limit=5)
+    for a in before:
+        bus.rts[a].on_liveliness(bus.keys.alive(str(victim), 1), True)
+    for _ in range(30):
+        bus.pump()
+        bus.fire_timers()
+    return bus
+
+
+def _done(bus: Bus) -> dict[int, dict]:
+    return {r["agent"]: r for r in bus.reports if r["ev"] == "done"}
+
+
+@pytest.mark.parametrize(("before", "after"), [
+    ([0, 1], [2, 3]),  # the root (3) starts after the departure: it answers the late SYNCs at once
+    ([2, 3], [0, 1]),  # the root starts before and repairs: it asks the members that never SYNC
+    ([1, 3], [0, 2]),
+])
+def test_agents_that_start_a_run_on_either_side_of_a_departure_agree_on_its_view(dataset, before, after):
+    # GIVEN five agents, of which agent 4 leaves just as the run starts: some start it before, some after
+    cfg = EposConfig(iterations=6, seed=3)
+    bus = _race(dataset, cfg, before, after)
+    # THEN all four finish, in one view with one epoch (one member set has one epoch everywhere)
+    done = _done(bus)
+    assert set(done) == {0, 1, 2, 3}
+    four = bus.rts[0].epoch_of((0, 1, 2, 3))
+    assert four == bus.rts[0].epoch_of(range(5)) + 1
+    assert {d["epoch"] for d in done.values()} == {four} and len({d["digest"] for d in done.values()}) == 1
+    assert {d["iterations"] for d in done.values()} == {cfg.iterations}
+    # AND the repair cost only the iterations of the first view: the repaired ones resumed at 0
+    assert {r["iteration"] for r in bus.reports if r["ev"] == "resume"} == {0}
+    assert {r["agent"] for r in bus.reports if r["ev"] == "resume"} >= set(before)
+
+
+def test_a_run_started_after_a_departure_is_a_fresh_run_at_the_next_epoch(dataset):
+    # GIVEN agent 4 gone before anyone starts: nobody repairs, and the run is the 4-agent run
+    cfg = EposConfig(iterations=6, seed=3)
+    bus = _race(dataset, cfg, [], [0, 1, 2, 3])
+    done = _done(bus)
+    assert set(done) == {0, 1, 2, 3} and {d["epoch"] for d in done.values()} == {bus.rts[0].epoch_of(range(4))}
+    assert not [r for r in bus.reports if r["ev"] in ("detect", "resume")]
+    assert sum(d["meter"]["messages"] for d in done.values()) == 2 * (4 - 1) * cfg.iterations
+
+
+def test_eligible_drones_leave_for_good_and_a_return_does_not_put_them_back(dataset):
+    # GIVEN a runtime whose runs are narrowed to the episode's drones (a flying drone's)
+    bus = _bus(dataset, n=5)
+    rt = bus.rts[0]
+    rt.eligible = {0, 1, 2, 3, 4}
+    assert rt.run_members() == (0, 1, 2, 3, 4)
+    # WHEN drone 3 leaves and comes back (its lease ran out, then it thawed)
+    rt.on_liveliness(bus.keys.alive("3", 1), True)
+    rt.on_liveliness(bus.keys.alive("3", 2), False)
+    # THEN it takes no part in this runtime's runs until the eligible drones are set again
+    assert "3" in rt.membership and rt.run_members() == (0, 1, 2, 4)
+    rt.eligible = None
+    assert rt.run_members() == (0, 1, 2, 3, 4)

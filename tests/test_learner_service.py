@@ -256,6 +256,42 @@ def test_the_service_makes_the_update_dorl_train_makes(tmp_path):
         again.close()
 
 
+def test_the_service_checkpoints_every_update_so_a_restart_goes_on_at_the_version_it_published(tmp_path):
+    # GIVEN a run that `dorl train` would checkpoint only every 1000 episodes
+    cfg = LEARN.model_copy(update={"episodes": 4, "eval_interval": 0, "checkpoint_interval": 1000})
+    trainer = build_learner_trainer(CFG, cfg, V, NamedSelector.of("epos"), tmp_path, tensorboard=False)
+    puts: list[tuple[str, bytes]] = []
+    svc = LearnerService(trainer, KEYS, 1, lambda k, p: puts.append((k, p)), mode="sync")
+    try:
+        svc.start()
+        assert (tmp_path / "checkpoint.pt").is_file(), "a checkpoint at start: a restart before update 1 resumes"
+        ro = collect(WorldVecEnv(CFG, V, 2, NamedSelector.of("epos"), 0), trainer.learner.actor, None, SEEDS,
+                     sample=True)
+        for t in transitions_of(ro, SEEDS):
+            svc.on_transition(*transition_payload(t), now=0.0)
+        svc.on_tick()
+        reports = [unpack_map(open_envelope(p, SWARM).body, {"ev": str}) for k, p in puts if k == KEYS.learn_report]
+        assert (reports[-1]["ev"], reports[-1]["received"]) == ("received", [[0, 6], [1, 6]])
+        n = len(puts)
+        svc.on_tick()
+        assert len(puts) == n, "no report on a tick when nothing came in"
+        # WHEN update 1 is made and published, and the learner is killed before checkpoint_interval
+        update = svc.learn(svc.ready_batch(0.0))
+        svc.published(update)
+    finally:
+        trainer.close()  # no stop(): as a SIGKILL, nothing written on the way out
+    # THEN a new incarnation on the folder resumes at version 1 and publishes the very same weights
+    again = build_learner_trainer(CFG, cfg, V, NamedSelector.of("epos"), tmp_path, resume=True, tensorboard=False)
+    try:
+        resumed = LearnerService(again, KEYS, 2, lambda k, p: None, mode="sync")
+        resumed.start()
+        assert (resumed.version, again.episode) == (1, 2)
+        digest = lambda payload: Weights.from_body(open_envelope(payload, SWARM, MAX_WEIGHTS_PAYLOAD).body).digest
+        assert digest(resumed.latest) == digest(update.payload)
+    finally:
+        again.close()
+
+
 def test_the_service_refuses_what_is_no_drones_transition(tmp_path):
     trainer = build_learner_trainer(CFG, LEARN.model_copy(update={"eval_interval": 0}), V, NamedSelector.of("epos"),
                                     tmp_path, tensorboard=False)
@@ -369,3 +405,48 @@ def test_dorl_learner_counts_hostile_transitions_learns_and_serves_its_weights(t
     assert (out / "checkpoint.pt").is_file() and (out / "policy.npz").is_file()
     with (out / "train.csv").open() as f:
         assert [int(r["episode"]) for r in csv.DictReader(f)] == [1]
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.xdist_group("swarm")
+def test_dorl_learner_killed_and_started_again_resumes_if_present(tmp_path):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "run"  # not there yet: --resume-if-present starts the run
+    argv = dorl_command("learner", "--swarm", SWARM, "--connect", endpoint, "--drones", "3", "--periods", "2",
+                        "--episodes", "2", "--seed", "4", "--sync", "--out", str(out), "--set", "learner.envs=1",
+                        "--set", "learner.workers=0", "--set", "learner.eval_interval=0", "--set", "learner.hidden=8",
+                        "--set", "learner.epochs=1", "--no-tensorboard", "--resume-if-present")
+    D, seed = 199, episode_seed(4, 0)
+    episode0 = [Transition(0, seed, t, u, 0, np.full(D, 0.1 * u, dtype=np.float32), (t + u) % 9, -0.5 * t, t == 1)
+                for t in range(2) for u in range(3)]
+    with Children(log_dir=str(tmp_path)) as kids:
+        r = kids.spawn("router", dorl_command("router", "--listen", endpoint), stdout=subprocess.PIPE)
+        assert r.proc.stdout.readline().startswith(b"dorl-router ready")
+        client = Client(endpoint)
+        try:
+            first = kids.spawn("learner", [*argv, "--incarnation", "1"])
+            assert client.report("weights")["version"] == 0, (tmp_path / "learner.log").read_text()
+            for t in episode0:
+                client.send(*transition_payload(t))
+            report = client.report("weights")
+            while report["version"] < 1:
+                report = client.report("weights")
+            v1 = client.latest()
+            # WHEN it is killed (no checkpoint on the way out) and started again the same way
+            first.proc.send_signal(signal.SIGKILL)
+            first.proc.wait(timeout=30)
+            kids.spawn("learner", [*argv, "--incarnation", "2"])
+            # THEN it goes on at version 1, episode 1, with the same weights, and learns on
+            report = client.report("weights")
+            assert (report["version"], report["episode"], report["episodes"]) == (1, 1, [])
+            assert client.latest().digest == v1.digest
+            seed1 = episode_seed(4, 1)
+            for t in episode0:
+                client.send(*transition_payload(Transition(1, seed1, t.t, t.drone, 1, t.obs, t.action, t.reward,
+                                                           t.done)))
+            assert client.report("done")["version"] == 2
+        finally:
+            client.close()
+    with (out / "train.csv").open() as f:
+        assert [int(r["episode"]) for r in csv.DictReader(f)] == [1, 2]

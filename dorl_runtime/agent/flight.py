@@ -16,6 +16,19 @@ core holds (plan 0 before any); an observation round that does not end lands wit
 own readings only (its V̂ then drifts from the swarm's, and the report says so); a world that
 does not answer is asked again, `sense_retries` times. Each is counted in the episode's report.
 
+Behind the swarm. A drone that was cut off (frozen past its lease, partitioned) and comes back is
+out of step: the survivors repaired its period's runs without it and fly on. It finds out when
+its run loses its majority (it saw everyone leave), when it holds a message of a run the swarm
+could not have reached with it (past the first run of its next period), when a newer episode
+starts, or when the world refuses its flight as of a closed period. It then abandons the episode
+at once — its runs end, its timers are cancelled, it sends nothing more of it — reports what it
+flew (`abandoned`: why) and flies again from the next episode start. The survivors do not wait
+for it meanwhile: their runs are narrowed to the drones alive at the episode's start, less
+every departure since (`AgentRuntime.eligible`), so its token coming back mid-episode puts it
+into none of their runs. That needs no liveliness change from the drone (a token withdrawn and
+declared again would be a join racing the next episode's start); it joins at the next episode
+start, as a restarted drone does.
+
 Communication is counted by kind — `epos` (the selection runs), `observation` (the observation
 rounds), `world` (the episode start received, the flights sent and readings received), and for
 a learning drone `transitions` (sent) and `weights` (received; agent/learning.py) — as messages
@@ -48,6 +61,13 @@ def run_number(episode: int, t: int, phase: int) -> int:
     return 1 + episode * 2 * MAX_PERIODS + 2 * t + phase
 
 
+class Behind(Exception):
+    """The swarm has moved on without this drone: the episode under way is abandoned."""
+
+
+WORLD_BEHIND = ("period-closed", "other-episode")  # the world's refusals that mean the swarm moved on
+
+
 @dataclass(frozen=True, slots=True)
 class FlightTimeouts:
     run_s: float = 60.0  # one EPOS run (selection or observation)
@@ -65,6 +85,7 @@ class EpisodeLog:
     comm: dict[str, list[int]] = field(default_factory=lambda: {k: [0, 0] for k in (*COMM_KINDS, *LEARN_KINDS)})
     world_received: list[int] = field(default_factory=lambda: [0, 0])
     timeouts: dict[str, int] = field(default_factory=dict)
+    abandoned: str | None = None  # why the drone gave the episode up (it was behind the swarm)
 
     def count(self, kind: str, messages: int, nbytes: int) -> None:
         row = self.comm[kind]
@@ -77,7 +98,7 @@ class EpisodeLog:
     def as_report(self) -> dict:
         return {"ev": "flown", "episode": self.episode, "periods": self.periods,
                 "comm": {k: list(v) for k, v in self.comm.items()}, "world_received": list(self.world_received),
-                "timeouts": dict(self.timeouts)}
+                "timeouts": dict(self.timeouts), "abandoned": self.abandoned}
 
 
 Sense = Callable[[bytes], Awaitable[bytes | None]]  # one query to the world: payload in, reply out (None: no reply)
@@ -95,8 +116,10 @@ class FlightLoop:
         self._waiting: dict[int, asyncio.Future] = {}
         self._last_episode = -1
         self.log: EpisodeLog | None = None
+        self._behind: str | None = None  # why the episode under way is being abandoned
         rt.run_reports = False
         rt.on_run_finished = self._finished
+        rt.on_out_of_step = self._out_of_step
 
     # -- inputs (on the loop) ------------------------------------------------------------------
 
@@ -121,6 +144,36 @@ class FlightLoop:
         self._last_episode = start.episode
         self._world_bytes = len(payload)
         self.episodes.put_nowait(start)
+        if self.flying:
+            self.fall_behind(f"episode {start.episode} started")
+
+    @property
+    def flying(self) -> bool:
+        return self.log is not None and not self.brain.done
+
+    def _out_of_step(self, what: str, run: int) -> None:
+        """The runtime's hint that the swarm may have moved on; held messages only prove it past
+        the first run of the next period (the others cannot finish the runs before it without us)."""
+        if not self.flying:
+            return
+        if what == "isolated":
+            self.fall_behind(f"run {run} lost its majority")
+        elif what == "held" and run > self._next_period_run():
+            self.fall_behind(f"held a message of run {run}")
+
+    def _next_period_run(self) -> int:
+        brain = self.brain
+        first = OBSERVATION if brain.method == "greedy" else SELECTION
+        return run_number(brain.episode.episode, brain.t + 1, first)
+
+    def fall_behind(self, why: str) -> None:
+        """Abandon the episode under way: every wait of it ends now."""
+        if self._behind is not None or not self.flying:
+            return
+        self._behind = why
+        for fut in self._waiting.values():
+            if not fut.done():
+                fut.set_exception(Behind(why))
 
     def _finished(self, st, eff) -> None:
         fut = self._waiting.pop(st.run, None)
@@ -143,17 +196,31 @@ class FlightLoop:
         if self.on_episode is not None:
             self.on_episode(start, log)
         brain.reset(start)
-        self.log = log
+        self.log, self._behind = log, None
+        # this episode's runs: the drones alive now; a departure leaves them until the next start
+        self.rt.eligible = {int(m) for m in self.rt.membership.members if m.isdigit()} & set(start.drones)
         log.world_received[0] += 1
         log.world_received[1] += getattr(self, "_world_bytes", 0)
-        while not brain.done and not self.rt.stop_requested:
-            decision, reward = await self._period(start.episode, log)
-            log.periods += 1
-            if self.on_period is not None:
-                self.on_period(decision, reward, brain.done)
-            self.rt.report({"ev": "period", "episode": start.episode, "t": brain.t - 1})
+        try:
+            while not brain.done and not self.rt.stop_requested:
+                decision, reward = await self._period(start.episode, log)
+                log.periods += 1
+                if self.on_period is not None:
+                    self.on_period(decision, reward, brain.done)
+                self.rt.report({"ev": "period", "episode": start.episode, "t": brain.t - 1})
+        except Behind as why:
+            log.abandoned = str(why)
+            self._end_run()
+            brain.abandon()
         self.rt.report(log.as_report())
         return log
+
+    def _end_run(self) -> None:
+        """The run in flight ends here: no timer of it fires, nothing of it is sent again."""
+        st = self.rt.state
+        if st is not None and not st.finished:
+            st.finished = True
+            self.rt.cancel_timers(run=st.run)
 
     async def _period(self, episode: int, log: EpisodeLog) -> tuple[Decision, float]:
         brain, t = self.brain, self.brain.t
@@ -179,6 +246,8 @@ class FlightLoop:
 
     async def _tree_run(self, run: int, config, plans, goal, kind: str, log: EpisodeLog):
         """One tree run of the runtime; (selected plan, global response), or None on timeout."""
+        if self._behind is not None:
+            raise Behind(self._behind)
         fut = asyncio.get_running_loop().create_future()
         self._waiting[run] = fut
         try:
@@ -196,6 +265,8 @@ class FlightLoop:
             if st is not None and st.run == run:
                 st.finished = True
                 self.rt.cancel_timers(run=run)
+                if st.isolated:  # it lost its link: the swarm went on without it
+                    raise Behind(f"run {run} timed out cut off") from None
             return None
         finally:
             self._waiting.pop(run, None)
@@ -210,6 +281,8 @@ class FlightLoop:
                            flight.to_body()).encode()
         loop = asyncio.get_running_loop()
         for _ in range(self.timeouts.sense_retries):
+            if self._behind is not None:
+                raise Behind(self._behind)
             log.count("world", 1, len(payload))
             asked = loop.time()
             reply = await self._sense(payload)
@@ -232,6 +305,8 @@ class FlightLoop:
             except EnvelopeRejected as rej:
                 rt.reject(rej.reason, rej.detail)
                 log.timeout("world-refused")
+                if rej.reason == "world-refused" and rej.detail.startswith(WORLD_BEHIND):
+                    raise Behind(f"the world: {rej.detail}") from None
                 if rej.reason == "world-refused":
                     break  # asking again gets the same answer
         return np.zeros(flight.ones.size)

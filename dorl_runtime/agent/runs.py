@@ -1,7 +1,8 @@
 """One tree run on one agent: its state, and carrying out what the EPOS core asks for.
 
-A run starts with a core built exactly as the in-process engine builds it (`new_state`) and a
-`started` report (`begin`). From then on every batch of core effects goes through `apply`:
+A run starts with a core built exactly as the in-process engine builds it (`new_state`), at the
+epoch of its members (`AgentRuntime.epoch_of`: every agent that starts with these members starts
+in this view), and a `started` report (`begin`). From then on every batch of core effects goes through `apply`:
 messages become enveloped puts on the receiver's key, timers become the driver's timers, each
 global response the root computes becomes an `iteration` report, and `Finished` ends the run
 with a `done` report that carries the selections and this agent's counters.
@@ -47,6 +48,12 @@ class RunState:
     warm: bool = True  # repairs keep the survivors' selections (MembershipChanged.warm)
     redone: int = 0  # iterations some survivor had started and now does again
     goal: np.ndarray | None = None  # the run's goal (the dataset's, or a flying drone's target)
+    start_epoch: int = 0  # the epoch of the members it started with
+
+    @property
+    def fresh(self) -> bool:
+        """Still in the view it started in: no repair here since (others may have repaired into it)."""
+        return self.view.epoch == self.start_epoch
 
 
 class TreeRuns:
@@ -60,12 +67,14 @@ class TreeRuns:
         rt = self.rt
         ids = rt.data.dataset_ids if rt.id in rt.data.dataset_ids else (rt.id,)
         # `all_sparse` is agreed for the run so that every agent decides with one cost model.
+        epoch = rt.epoch_of(members)
         core = EposAgent.for_agent(
             rt.id, plans, config=config, goal=goal, ids=ids, members=members,
-            all_sparse=all_sparse, run=run, epoch=0,
+            all_sparse=all_sparse, run=run, epoch=epoch,
         )
         rt.meter.reset()
-        return RunState(run, config, members, View(run, 0, members), core, rt.clock(), warm=warm, goal=goal)
+        return RunState(run, config, members, View(run, epoch, members), core, rt.clock(), warm=warm, goal=goal,
+                        resumed_epoch=epoch, start_epoch=epoch)
 
     def begin(self, st: RunState) -> None:
         """Report the run as started and hand the core its Start (the runtime's state is `st`)."""

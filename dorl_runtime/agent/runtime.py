@@ -14,7 +14,19 @@ run, of an older epoch, or of the same epoch but another member set is dropped w
 reason; one of a newer epoch or a run not yet started is held (bounded) until this agent gets
 there. The core fences once more on its own fields.
 
-Agents that join during a run take part from the next run.
+Agents that join during a run take part from the next run. A run's members are the agents alive
+when it starts, narrowed to `eligible` when that is set: a flying drone's flight loop sets it at
+each episode start to the drones alive then, and every departure removes one for the rest of the
+episode, so a drone that comes back mid-episode (thawed, healed) is in no survivor's runs until
+the next episode start (agent/flight.py).
+
+Epochs are counted against the swarm's ids (`AgentData.dataset_ids`), not against the members a
+run started with: a view's epoch is a function of its member set, so an agent that starts a run
+just after a departure is in the same view, at the same epoch, as one that started just before
+and has repaired since (view_agreement.py reconciles their iterations).
+
+`on_out_of_step(what, run)` tells a flight loop that this agent may be behind the swarm: it held
+a message of a later run ("held"), or its run lost its majority ("isolated").
 """
 
 from __future__ import annotations
@@ -111,6 +123,9 @@ class AgentRuntime:
         # A flying drone runs two EPOS runs a period; the orchestrator then hears of its
         # episodes (agent/flight.py), not of every run's start, iterations and end.
         self.run_reports = True
+        # The drones a run may include (None: every agent alive); departures leave it for good.
+        self.eligible: set[int] | None = None
+        self.on_out_of_step: Callable[[str, int], None] | None = None
         self.log = get_logger("dorl.agent").bind(agent=self.id)
         self._reject_logged: dict[str, int] = {}
 
@@ -125,6 +140,8 @@ class AgentRuntime:
         changed = (self.membership.delete if deleted else self.membership.put)(str(agent), inc)
         if not changed:
             return
+        if deleted and self.eligible is not None:
+            self.eligible.discard(agent)
         self._report_view()
         st = self.state
         if st is not None and not st.finished and deleted and agent in st.view.members:
@@ -214,6 +231,8 @@ class AgentRuntime:
     def hold(self, env: Envelope) -> None:
         """Keep a message for a run or view this agent has not reached yet."""
         self._held.append(env)
+        if self.on_out_of_step is not None:
+            self.on_out_of_step("held", env.run)
         if len(self._held) > MAX_HELD:
             dropped = self._held.pop(0)
             self.reject("held-overflow", f"run {dropped.run} epoch {dropped.epoch}")
@@ -255,9 +274,7 @@ class AgentRuntime:
         self._refuse_old_run(run)
         self.a2a = None
         self.cancel_timers()
-        members = tuple(int(m) for m in self.membership.members if m.isdigit())
-        if self.id not in members:
-            members = tuple(sorted(members + (self.id,)))
+        members = self.run_members()
         plans = plans if plans is not None else self.data.plans
         if plans is None:
             raise EnvelopeRejected("no-plans", f"run {run}: this agent has no plans of its own")
@@ -265,6 +282,19 @@ class AgentRuntime:
                                          goal=goal if goal is not None else self.data.goal)
         self.runs.begin(self.state)
         self.replay()
+
+    def run_members(self) -> tuple[int, ...]:
+        """Who a run started now takes part with: the agents alive (and eligible), this one included."""
+        alive = {int(m) for m in self.membership.members if m.isdigit()}
+        if self.eligible is not None:
+            alive &= self.eligible
+        return tuple(sorted(alive | {self.id}))
+
+    def epoch_of(self, members) -> int:
+        """A view's epoch: how many of the swarm's ids it lacks, so one member set has one epoch on
+        every agent, however many departures each saw during the run."""
+        ids = self.data.dataset_ids
+        return max(0, len(ids) - len(members)) if self.id in ids else 0
 
     def start_all_to_all(self, run: int, config: EposConfig) -> None:
         self._refuse_old_run(run)

@@ -4,6 +4,13 @@ It reads the scenario and the learner configuration the way `dorl train` does (t
 --config file with its [learner] table, the same --set fields), joins the swarm's router as a
 client, learns from the transitions the drones send and publishes each new version of the
 weights, until SIGTERM. The run folder is `dorl train`'s.
+
+A learner restarted after a crash (what `dorl swarm train` does to a killed learner, or a
+supervisor's restart policy) passes `--resume-if-present`: it resumes from the folder's
+checkpoint when there is one and starts the run otherwise. The service checkpoints at start and
+after every update (learner/service.py), so a checkpoint is missing only when the learner died
+before it finished starting; what it logged then (eval.csv's row of the untrained policy) is
+started over with it.
 """
 
 from __future__ import annotations
@@ -49,7 +56,11 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--periods", type=int, default=None, help="Periods T per episode (default 8).")
     p.add_argument("--workers", type=int, default=None, help="Worker processes of the evaluation worlds (default 2).")
     p.add_argument("--out", default=None, metavar="DIR", help="Run folder (default runs/do-rl-seed<S>).")
-    p.add_argument("--resume", action="store_true", help="Continue the run in --out from its checkpoint.")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="Continue the run in --out from its checkpoint.")
+    again.add_argument("--resume-if-present", action="store_true",
+                       help="Continue the run in --out from its checkpoint if it has one, else start it "
+                       "(a restarted learner: it goes on at the newest version it published).")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--sync", dest="mode", action="store_const", const="sync",
                       help="Update on whole batches of episodes in episode order (drones wait for each version).")
@@ -93,11 +104,14 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--{name.replace('_', '-')} {value}: must be a positive number")
     cfg, learner = load_train_config(args)
     out = Path(args.out or f"runs/do-rl-seed{learner.seed}")
-    if not args.resume and any((out / f).exists() for f in (CHECKPOINT_FILE, "train.csv")):
+    resume = args.resume or (args.resume_if_present and (out / CHECKPOINT_FILE).is_file())
+    if args.resume_if_present and not resume:
+        _start_over(out)
+    elif not resume and any((out / f).exists() for f in (CHECKPOINT_FILE, "train.csv")):
         raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     opts = LearnerOptions(
         swarm=args.swarm, zenoh=_zenoh_options(args), scenario=cfg, learner=learner, values=_values(cfg),
-        selector=NamedSelector.of(SWARM_SELECTOR), out=out, resume=args.resume, mode=args.mode,
+        selector=NamedSelector.of(SWARM_SELECTOR), out=out, resume=resume, mode=args.mode,
         buffer_bytes=int(args.buffer_mb * (1 << 20)), close_after_s=args.close_after,
         world_metrics=args.world_metrics, tensorboard=not args.no_tensorboard, incarnation=args.incarnation,
     )
@@ -107,6 +121,18 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(err)) from None
     except zenoh.ZError as err:  # cannot reach the router, or refused by it
         raise UserError(f"learner: cannot join the swarm: {err}") from None
+
+
+def _start_over(out: Path) -> None:
+    """No checkpoint in `out`: the logs there are those of a learner that died while starting
+    (before its first checkpoint), and a fresh start writes them again."""
+    for name in ("train.csv", "eval.csv"):
+        try:
+            (out / name).unlink()
+        except FileNotFoundError:
+            pass
+        except OSError as err:
+            raise UserError(f"{out / name}: cannot start the run over ({err.strerror})") from None
 
 
 def _values(cfg):

@@ -39,7 +39,14 @@ def add_train_parser(ssub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML or YAML: scenario fields, plus a [learner] table.")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="Override a field: scenario (grid.rows=10) or learner (learner.envs=4); repeatable.")
-    p.add_argument("--netns", action="store_true", help="Put every drone on its own network namespace.")
+    p.add_argument("--netns", action="store_true",
+                   help="Put every drone, and the learner, on its own network namespace (implied by network faults).")
+    p.add_argument("--faults", metavar="PLAN", help=(
+        "TOML fault plan, as `swarm fly --faults` (episode = the n-th episode flown, re-flown ones included; "
+        "at_period or at_s), with one more target: agents = [\"learner\"] — kill (duration_s: restarted, "
+        "resuming from its checkpoint), restart, freeze/unfreeze, and with namespaces partition/heal/delay/"
+        "loss/clear on its link. The report names each fault, when it landed, the learner's restarts, the "
+        "transitions lost and the episodes re-flown (sync)."))
     p.add_argument("--lease-ms", type=int, default=1000, help="Zenoh lease on every link (default 1000).")
     p.add_argument("--epos-timeout", type=float, default=1.0, help="Seconds an EPOS wait lasts before a resend.")
     p.add_argument("--ready-timeout", type=float, default=60.0,
@@ -67,6 +74,25 @@ def _write_configs(folder: Path, cfg, learner) -> tuple[Path, Path]:
     return world, full
 
 
+def _fault_plan(args: argparse.Namespace, cfg, learner):
+    """The --faults plan, read and checked against the drones, --episodes and --periods before
+    anything starts."""
+    if not args.faults:
+        return None
+    # the plan reader and its checks (they bring the orchestrator's modules, Zenoh): paid by --faults only
+    from dorl_runtime.swarm.faults import FaultPlanError, load_plan
+    from dorl_runtime.swarm.train import check_train_plan
+
+    try:
+        plan = load_plan(args.faults, list(range(cfg.drones)), flying=True)
+        check_train_plan(plan, learner.episodes, cfg.periods, args.faults)
+    except FaultPlanError as err:
+        raise UserError(str(err)) from None
+    except UnicodeDecodeError as err:
+        raise UserError(f"{args.faults}: not UTF-8 text (byte 0x{err.object[err.start]:02x} at offset {err.start})") from None
+    return plan
+
+
 def run_train(args: argparse.Namespace) -> int:
     # the orchestrator (asyncio, Zenoh), the configuration, the testbed reader and the world model:
     # paid by a training run only
@@ -90,6 +116,7 @@ def run_train(args: argparse.Namespace) -> int:
     check_log_dir(args.log_dir)
     args.drones, args.workers = args.agents, None  # what load_train_config reads besides ours
     cfg, learner = load_train_config(args)
+    plan = _fault_plan(args, cfg, learner)
     if cfg.testbed not in ("dense", "sparse"):  # every process reads the same file, wherever it runs from
         cfg = cfg.model_copy(update={"testbed": str(Path(cfg.testbed).resolve())})
     out = Path(args.out or f"runs/do-rl-seed{learner.seed}").resolve()
@@ -105,14 +132,13 @@ def run_train(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="dorl-train-") as tmp:
         scenario, full = _write_configs(Path(tmp), cfg, learner)
         agent_args = ["--method", "do-rl", "--train", "--config", str(scenario)]
-        learner_args = ["--config", str(full), "--out", str(out), f"--{args.mode}", "--world-metrics",
-                        *(["--resume"] if args.resume else [])]
+        learner_args = ["--config", str(full), "--out", str(out), f"--{args.mode}", "--world-metrics"]
         spec = TrainSpec(
             swarm=SwarmSpec(dataset=None, agents=list(range(cfg.drones)), epos=EposConfig(), netns=args.netns,
                             lease_ms=args.lease_ms, epos_timeout_s=args.epos_timeout,
                             ready_timeout_s=args.ready_timeout, run_timeout_s=args.episode_timeout,
-                            log_dir=args.log_dir, agent_args=agent_args),
-            episodes=learner.episodes, seed=learner.seed, envs=learner.envs, mode=args.mode,
+                            log_dir=args.log_dir, agent_args=agent_args, faults=plan),
+            episodes=learner.episodes, seed=learner.seed, envs=learner.envs, mode=args.mode, resume=args.resume,
             world_args=["--config", str(scenario), "--set", "split=train"], learner_args=learner_args,
             episode_timeout_s=args.episode_timeout, version_timeout_s=args.version_timeout,
         )
@@ -132,4 +158,12 @@ def run_train(args: argparse.Namespace) -> int:
     print("per episode: " + ", ".join(f"{k} {row['messages']:.0f} messages / {row['app_bytes']:.0f} B"
                                      for k, row in comm.items()))
     print(f"learner: {report['learner']}")
+    tr = report["transitions"]
+    if tr["lost"] or report["faults"]:
+        print(f"transitions: {tr['sent']} sent, {tr['received']} received, {tr['lost']} lost; "
+              f"{report['episodes_reflown']} episodes re-flown; learner restarts: {report['learner_restarts']}")
+        for f in report["faults"]:
+            where = (f"episode {f['landed_episode']}, period {f['landed_period']}" if f["applied"]
+                     else f"not applied: {f['reason']}")
+            print(f"fault #{f['plan_index'] + 1} {f['action']} {f['targets']}: {where}")
     return 0

@@ -24,6 +24,8 @@ actions and targets, timed by episode instead of run:
     at_period = 1                 # when the first drone reports it has landed period 0 (0: right
                                   # after the episode command), or at_s: seconds into the episode
     agents = [2] | ["world"]      # drones, or the world service (kill, freeze, unfreeze, restart)
+    agents = ["learner"]          # a training swarm's learner service (`dorl swarm train --faults`):
+                                  # every action; kill and freeze need duration_s (or use restart)
 
 `run` and `at_iteration` belong to `swarm up` plans and `episode` and `at_period` to `swarm fly`
 plans; each is refused in the other, naming the fault and the field. What the times mean and
@@ -45,6 +47,8 @@ _UP_KEYS = {"run", "at_iteration"}  # a run of `swarm up` and the root's iterati
 _FLY_KEYS = {"episode", "at_period"}  # an episode of `swarm fly` and the period the drones reached
 WORLD = "world"  # a flying swarm's world service as a fault target
 WORLD_ACTIONS = ("kill", "freeze", "unfreeze", "restart")  # the world has no link of its own to cut
+LEARNER = "learner"  # a training swarm's learner service as a fault target (its own link with --netns)
+SERVICES = (WORLD, LEARNER)  # the targets that are services, not drones
 
 
 class FaultPlanError(ValueError):
@@ -144,6 +148,8 @@ def parse_plan(data: dict, agents: list[int], source: str = "<plan>", *, flying:
             raise FaultPlanError(f"{where}: duration_s has no meaning for {action}")
         if WORLD in resolved:
             _check_world_fault(action, duration, where)
+        if LEARNER in resolved:
+            _check_learner_fault(action, duration, where)
         out.append(Fault(
             action, 0 if flying else order, at_s, None if flying else at_step, tuple(resolved), float(delay),
             float(loss), None if duration is None else float(duration), i,
@@ -179,12 +185,12 @@ def _targets(raw: dict, agents: list[int], where: str, rng: random.Random, flyin
         return sorted(rng.sample(sorted(agents), count))
     resolved: list[int | str] = []
     for a in named:
-        if a == "root" or (flying and a == WORLD):
+        if a == "root" or (flying and a in SERVICES):
             resolved.append(a)
         elif isinstance(a, int) and not isinstance(a, bool) and a in agents:
             resolved.append(a)
         else:
-            extra = ", \"root\" or \"world\"" if flying else " or \"root\""
+            extra = ", \"root\" or \"world\" (\"learner\" in a training swarm)" if flying else " or \"root\""
             raise FaultPlanError(f"{where}: agent {a!r} is not one of the swarm's ids {agents[:8]}…{extra}")
     return resolved
 
@@ -196,6 +202,12 @@ def _check_world_fault(action: str, duration: float | None, where: str) -> None:
     if action in ("kill", "freeze") and duration is None:
         raise FaultPlanError(f"{where}: {action} of the world needs duration_s (or use restart): without "
                              "the world no period can close and no episode end")
+
+
+def _check_learner_fault(action: str, duration: float | None, where: str) -> None:
+    if action in ("kill", "freeze") and duration is None:
+        raise FaultPlanError(f"{where}: {action} of the learner needs duration_s (or use restart): without "
+                             "the learner the run never learns from its last episodes")
 
 
 def load_plan(path: str | Path, agents: list[int], *, flying: bool = False) -> FaultPlan:

@@ -37,6 +37,16 @@ On "world" (kill and freeze need duration_s: without the world no period closes)
                their sensing query again meanwhile.
     kill (its duration_s restarts it), freeze, unfreeze: signals on the world process.
 
+On "learner" (a training swarm, `dorl swarm train --faults`; swarm/train.py's LearnerProcess):
+    kill       SIGKILL; its duration_s starts a new incarnation on the same run folder
+               (`dorl learner --resume-if-present`), which resumes from its checkpoint.
+    restart    the same at once.
+    freeze, unfreeze: signals. partition, heal, delay, loss, clear: on the learner's own veth
+               link (with --netns the learner runs on its own namespace, like a drone).
+    In sync mode a new incarnation starts when no episode is in flight (at once between
+    episodes, else once the episode in flight ends, which the orchestrator waits for): an episode
+    half flown before it subscribed would reach it with its first periods missing.
+
 What stays. A fault holds until its duration_s or a later fault undoes it, across episodes too: a
 drone frozen for good stays out of the later episodes, and the swarm's runs go on without it.
 
@@ -56,7 +66,7 @@ from dataclasses import dataclass
 from dorl_runtime.agent.world_protocol import WorldCommand
 from dorl_runtime.logs import get_logger
 from dorl_runtime.swarm.fault_injector import FaultInjector
-from dorl_runtime.swarm.faults import UNDO, WORLD, Fault, FaultPlan, FaultPlanError
+from dorl_runtime.swarm.faults import LEARNER, UNDO, WORLD, Fault, FaultPlan, FaultPlanError
 from dorl_runtime.swarm.observer import SwarmObserver
 from dorl_runtime.swarm.processes import SwarmProcesses
 from dorl_runtime.swarm.report import FaultRecord
@@ -67,15 +77,21 @@ RESTART_NOTE = "a drone joins at an episode start: its new incarnation started w
 LOSES_THE_DRONE = {"kill": "killed", "freeze": "frozen", "partition": "partitioned", "restart": "restarted"}
 
 
-def check_fly_plan(plan: FaultPlan, episodes: int, periods: int | None, source: str = "<plan>") -> None:
+def check_fly_plan(plan: FaultPlan, episodes: int, periods: int | None, source: str = "<plan>", *,
+                   learner: bool = False) -> None:
     """Refuse a fault that would never land: an episode ≥ `episodes`, a period ≥ `periods` (None:
-    not known here), or one of a `swarm up` plan."""
+    not known here), one of a `swarm up` plan, or — unless `learner` (a training swarm) — one on
+    the learner."""
+    flies = "--episodes" if learner else "--seeds"
     for f in plan.faults:
         where = f"{source}: fault #{f.index + 1} ({f.action})"
         if not f.flying:
             raise FaultPlanError(f"{where}: is a `swarm up` fault (timed by run); read the plan with flying=True")
+        if LEARNER in f.agents and not learner:
+            raise FaultPlanError(f"{where}: a flying swarm has no learner; learner faults belong to "
+                                 "`dorl swarm train --faults`")
         if f.episode >= episodes:
-            raise FaultPlanError(f"{where} is for episode {f.episode}, but --seeds {episodes} flies episodes "
+            raise FaultPlanError(f"{where} is for episode {f.episode}, but {flies} {episodes} flies episodes "
                                  f"0..{episodes - 1} (it would never be applied)")
         if f.at_period is not None and periods is not None and f.at_period >= periods:
             raise FaultPlanError(f"{where} is due at period {f.at_period}, but --periods {periods} makes periods "
@@ -158,10 +174,14 @@ class FlyFaultInjector(FaultInjector):
     times them by episode and period, acts on the world service too, and starts a restarted
     drone's new incarnation between episodes."""
 
-    def __init__(self, processes: SwarmProcesses, plan: FaultPlan, world: WorldProcess) -> None:
+    def __init__(self, processes: SwarmProcesses, plan: FaultPlan, world: WorldProcess, learner=None) -> None:
+        """`learner`: a training swarm's learner process (swarm/train.py's LearnerProcess: child(),
+        kill(), restart(), link_id, defer_restarts), the target "learner"; None in a flying swarm."""
         records = [FlyFaultRecord(f, []) for f in plan.faults]
         super().__init__(processes, records, list(processes.spec.agents))
         self.world = world
+        self.learner = learner
+        self._learner_restart: FaultRecord | None = None  # deferred to the episode's end (sync)
         self.episode: int | None = None  # the episode in flight; None between episodes
         self.period_in_flight = 0
         self._restarts: dict[int, FlyFaultRecord] = {}  # drones to start again once the episode ends
@@ -208,6 +228,9 @@ class FlyFaultInjector(FaultInjector):
             self._spawn(drone)
             rec.restarted_after_episode = episode
         self._restarts.clear()
+        if self._learner_restart is not None:  # before the next episode: the orchestrator waits for it
+            rec, self._learner_restart = self._learner_restart, None
+            await self._restart_learner(rec)
 
     async def close(self) -> None:
         """The swarm is stopping: nothing more lands, nothing is undone."""
@@ -285,6 +308,9 @@ class FlyFaultInjector(FaultInjector):
             if owner is sub:  # a kill's restart, deferred to the episode's end: it belongs to the kill
                 self._restarts[drone] = rec
                 rec.note = RESTART_NOTE
+        if self._learner_restart is sub:  # the learner's, likewise
+            self._learner_restart = rec
+            rec.note = "the new learner incarnation starts once the episode in flight ends"
         rec.undone_t = sub.applied_t if sub.applied_t is not None else time.time()
         rec.undone_episode = self.episode
         if sub.skipped is not None:
@@ -295,6 +321,10 @@ class FlyFaultInjector(FaultInjector):
         for a in fault.agents:
             if a == WORLD:
                 out.append(WORLD)
+            elif a == LEARNER:
+                if self.learner is None:
+                    raise RuntimeError("this swarm has no learner")
+                out.append(LEARNER)
             elif a == "root":  # the highest live id is the root of every tree the drones build
                 alive = [m for m in self.processes.alive_agents() if m not in self._killed]
                 if not alive:
@@ -308,6 +338,8 @@ class FlyFaultInjector(FaultInjector):
         action = rec.fault.action
         if target == WORLD:
             self._act_on_world(rec, action)
+        elif target == LEARNER:
+            self._act_on_learner(rec, action)
         elif action == "restart":
             self._restart_drone(rec, int(target))
         else:
@@ -348,6 +380,39 @@ class FlyFaultInjector(FaultInjector):
             child.freeze()
         elif action == "unfreeze":
             child.unfreeze()
+
+    def _act_on_link(self, rec: FaultRecord, agent, topo) -> None:
+        super()._act_on_link(rec, self.learner.link_id if agent == LEARNER else agent, topo)
+
+    def _act_on_learner(self, rec: FaultRecord, action: str) -> None:
+        child = self.learner.child()
+        if action == "restart":
+            if child is not None and child.alive():
+                self._track(asyncio.get_running_loop().create_task(self.learner.kill()))
+            if self.learner.defer_restarts and self.episode is not None:
+                self._learner_restart = rec
+                if isinstance(rec, FlyFaultRecord):
+                    rec.note = "the new learner incarnation starts once the episode in flight ends"
+                return
+            self._track(asyncio.get_running_loop().create_task(self._restart_learner(rec)))
+        elif child is None or not child.alive():
+            raise RuntimeError("the learner service is not running")
+        elif action == "kill":
+            self._track(asyncio.get_running_loop().create_task(self.learner.kill()))
+        elif action == "freeze":
+            child.freeze()
+        elif action == "unfreeze":
+            child.unfreeze()
+
+    async def _restart_learner(self, rec: FaultRecord) -> None:
+        try:
+            await self.learner.restart()
+        except SwarmError as err:  # the run then times out waiting for the learner, naming it
+            if rec.fault.action == "restart":
+                rec.skipped = str(err)
+            else:
+                rec.note = f"its restart failed: {err}"
+            log.warning("learner restart failed", reason=str(err))
 
     async def _restart_world(self, rec: FaultRecord) -> None:
         try:

@@ -20,7 +20,31 @@ transitions go from the drones to the learner, weights from the learner to the d
            ("run-over").
 
 Either way the run ends once the learner reports the last update done (its checkpoint and
-policy.npz written). The report: episodes flown, updates, wall seconds, episodes per second,
+policy.npz written).
+
+Faults (`--faults PLAN`, swarm/fly_faults.py; `episode` is the number of the episode the swarm
+flies, 0-based, re-flown ones included). The learner is a target ("learner"): killed (its
+duration_s restarts it), restarted, frozen, and with `--netns` — the learner then has its own
+namespace and veth link, like a drone — partitioned, healed, delayed, made lossy. A restarted
+learner (`dorl learner --resume-if-present`, a new incarnation) resumes from its checkpoint,
+written after every update before the update's weights went out, so it goes on at the newest
+version the drones hold and re-publishes it (they ignore the same version).
+    async  the drones never wait: they fly on with the weights they hold, and what they send
+           while the learner is away is lost (no subscriber); the restarted learner masks the
+           missing first steps of the episode in flight and learns on.
+    sync   the batch in flight is re-collected: once the new incarnation reports, the
+           orchestrator flies the episodes from its episode count on again, with the same seeds
+           (episode_seed(S, e)) under new episode numbers (a drone and the world take each episode
+           number once). The drones' streams are keyed by the seed and they hold the same version,
+           so the re-flown episodes are the lost ones, transition for transition, and the run still
+           learns exactly what `dorl train` learns. The new incarnation starts when no episode is in
+           flight, and the next episode starts once it reports. Every wait for a version is bounded
+           (`version_timeout_s`), and a new incarnation ends it.
+The report counts, per episode, the transitions the drones sent and those the learner said it
+received (its `received` counts, summed over its incarnations): the difference was lost — on a
+cut link, with no learner to take it, or in a killed learner's buffer. It names the faults (when
+each landed, what it did), the learner's restarts (how long each took, the version and episode it
+resumed at) and the episodes re-flown. The report: episodes flown, updates, wall seconds, episodes per second,
 communication by kind (epos, observation, world, transitions, weights: messages and application
 bytes the drones counted; the wire bytes the kernel counted on the links to the router), and
 the learner's counts (transitions refused by reason, stale dropped, steps masked).
@@ -29,7 +53,9 @@ the learner's counts (transitions refused by reason, stale dropped, steps masked
 from __future__ import annotations
 
 import asyncio
+import os
 import secrets
+import signal
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -44,13 +70,18 @@ from dorl_runtime.agent.zconf import Credentials
 from dorl_runtime.env.vecenv import episode_seed
 from dorl_runtime.logs import get_logger
 from dorl_runtime.swarm.children import Child, dorl_command
+from dorl_runtime.swarm.faults import LEARNER
 from dorl_runtime.swarm.fly import EpisodeAccount, FlySpec, _communication, _episode
+from dorl_runtime.swarm.fly_faults import FlyFaultInjector, WorldProcess, check_fly_plan
+from dorl_runtime.swarm.netns import netem_available
 from dorl_runtime.swarm.observer import SwarmObserver
-from dorl_runtime.swarm.processes import SwarmProcesses
+from dorl_runtime.swarm.processes import RELAY_PORT, SwarmProcesses
+from dorl_runtime.swarm.relay import DelayRelay
 from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 
 log = get_logger("dorl.swarm")
 TRAIN_MODES = ("sync", "async")
+SETTLE_S = 3.0  # after the last episode: how long the learner's received counts may take to come in
 
 
 @dataclass
@@ -62,6 +93,7 @@ class TrainSpec:
     mode: str = "async"
     world_args: list[str] = field(default_factory=list)  # --config/--set for `dorl world` (the train split)
     learner_args: list[str] = field(default_factory=list)  # --config/--out/... for `dorl learner`
+    resume: bool = False  # the first learner resumes the run in its --out (restarted ones: if present)
     episode_timeout_s: float = 600.0
     version_timeout_s: float = 600.0  # bound on an update (sync) and on the last one
 
@@ -73,22 +105,63 @@ class TrainSpec:
 
 
 class TrainingProcesses(SwarmProcesses):
-    """A flying swarm's processes plus the learner service, beside the router and the world."""
+    """A flying swarm's processes plus the learner service. On loopback the learner runs beside
+    the router and the world; on namespaces it has its own namespace and veth link, like a drone
+    (the topology's link `learner_link_id`, one above the highest drone id), so a fault plan can
+    cut, slow or thin its link alone — through a delay relay where the kernel has no netem."""
+
+    @property
+    def learner_link_id(self) -> int:
+        return max(self.spec.agents) + 1
+
+    async def _start_relays(self) -> None:
+        # the router's namespace exists now and the router is not up yet: the learner's link first
+        self.topology.add_agent(self.learner_link_id)
+        faults = self.spec.faults.faults if self.spec.faults else ()
+        delayed = [f for f in faults if f.action == "delay"]
+        if not delayed or netem_available():
+            return
+        victims: set[int] = set()
+        for f in delayed:
+            for a in f.agents:
+                if a == "root":
+                    victims |= set(self.spec.agents)
+                elif a == LEARNER:
+                    victims.add(self.learner_link_id)
+                elif isinstance(a, int):
+                    victims.add(a)
+        for a in sorted(victims):
+            link = self.topology.links[a]
+            relay = DelayRelay(self.topology.router_ns, (link.router_addr, RELAY_PORT), ("127.0.0.1", self.port))
+            await relay.start()
+            self.relays[a] = relay
 
     def spawn_learner(self, args: list[str]) -> Child:
-        argv = dorl_command("learner", "--swarm", self.spec.swarm, "--connect", f"tcp/127.0.0.1:{self.port}",
+        endpoint, netns = f"tcp/127.0.0.1:{self.port}", None
+        if self.topology is not None:
+            link = self.topology.links[self.learner_link_id]
+            port = RELAY_PORT if self.learner_link_id in self.relays else self.port
+            endpoint, netns = f"tcp/{link.router_addr}:{port}", link.netns
+        argv = dorl_command("learner", "--swarm", self.spec.swarm, "--connect", endpoint,
                             "--lease-ms", str(self.spec.lease_ms), *args)
-        return self.children.spawn("learner", argv, env=self._auth_env(),
-                                   netns=self.topology.router_ns if self.topology else None)
+        return self.children.spawn("learner", argv, env=self._auth_env(), netns=netns)
+
+    def learner(self) -> Child | None:
+        return self.children.get("learner")
 
 
 class LearningTracker:
     """Which weights version the learner published last and which one every drone holds, from
-    the learner's reports (learn/report) and the drones' (`{"ev": "weights", "version"}`)."""
+    the learner's reports (learn/report) and the drones' (`{"ev": "weights", "version"}`); and,
+    per learner incarnation, its last report (its counts) and the transitions it received."""
 
     def __init__(self, observer: SwarmObserver, keys: Keys) -> None:
         self.keys = keys
-        self.learner: dict[str, Any] | None = None  # its last report
+        self.learner: dict[str, Any] | None = None  # the last report of the newest incarnation
+        self.incarnation = -1  # the newest incarnation that reported
+        self.incarnations: dict[int, dict[str, Any]] = {}  # each one's last report
+        self.received: dict[tuple[int, int], int] = {}  # (incarnation, episode) → transitions received
+        self.learned: set[int] = set()  # the episodes some incarnation's update learned from
         self.done = False
         self.drones: dict[int, int] = {}  # drone → the version it holds
         self.rejected = 0  # learner reports that were not
@@ -126,21 +199,57 @@ class LearningTracker:
                 self.rejected += 1
                 log.warning("learner report rejected", reason=rej.reason)
                 continue
-            if self.learner is None or body["version"] >= self.learner["version"]:
-                self.learner = body
-            self.done = self.done or body["ev"] == "done"
+            self._note(env.incarnation, body)
             self._poke()
+
+    def _note(self, incarnation: int, body: dict[str, Any]) -> None:
+        # the newest incarnation's newest version is the learner's state; a dead one's late
+        # report still tells what it counted and received
+        if incarnation > self.incarnation or (incarnation == self.incarnation
+                                              and body["version"] >= self.learner["version"]):
+            self.learner, self.incarnation = body, incarnation
+        self.incarnations[incarnation] = body
+        for pair in body.get("received", []):
+            if isinstance(pair, list) and len(pair) == 2 and all(type(x) is int for x in pair):
+                key = (incarnation, pair[0])
+                self.received[key] = max(self.received.get(key, 0), pair[1])  # cumulative: a lost report is made good
+        if body["ev"] == "weights":
+            self.learned.update(e for e in body.get("episodes", []) if type(e) is int)
+        self.done = self.done or body["ev"] == "done"
+
+    def lost_with_learner(self) -> int:
+        """Transitions a replaced (killed) incarnation had received, of episodes no incarnation
+        learned from: they died in its buffer."""
+        return sum(n for (inc, e), n in self.received.items() if inc != self.incarnation and e not in self.learned)
+
+    def received_in(self, episode: int) -> int:
+        """Transitions of `episode` that reached a learner, over all its incarnations."""
+        return sum(n for (_, e), n in self.received.items() if e == episode)
+
+    def counts(self) -> dict[str, Any]:
+        """The learner's counts, summed over its incarnations (each counts from zero)."""
+        refused: dict[str, int] = {}
+        out = {"refused": refused, "stale": 0, "masked": 0, "episodes_empty": 0}
+        for body in self.incarnations.values():
+            for reason, n in (body.get("refused") or {}).items():
+                refused[reason] = refused.get(reason, 0) + n
+            for k in ("stale", "masked", "episodes_empty"):
+                out[k] += body.get(k) or 0
+        return out
 
     def _poke(self) -> None:
         self._changed.set()
         self._changed = asyncio.Event()
 
-    async def wait(self, ok, what: str, timeout: float, exited) -> None:
-        """Until `ok()` holds; SwarmError naming `what` after `timeout` seconds."""
+    async def wait(self, ok, what: str, timeout: float, exited, fail: bool = True) -> bool:
+        """Until `ok()` holds (True); after `timeout` seconds SwarmError naming `what`, or False
+        when not `fail`."""
         deadline = time.monotonic() + timeout
         while not ok():
             left = deadline - time.monotonic()
             if left <= 0:
+                if not fail:
+                    return False
                 raise SwarmError(f"{what} within {timeout:.0f}s: learner at {self.version}, drones at "
                                  f"{dict(sorted(self.drones.items()))}; exited: {exited()[:10]}")
             try:
@@ -148,6 +257,7 @@ class LearningTracker:
                     await self._changed.wait()
             except TimeoutError:
                 pass
+        return True
 
     @property
     def version(self) -> int:
@@ -163,24 +273,95 @@ class LearningTracker:
             pass
 
 
+class LearnerProcess:
+    """The learner service as a process the orchestrator (and a fault plan) can kill and start
+    again: every incarnation runs on the same run folder, so a new one resumes from its
+    checkpoint. `restarts` says of each restart how long it took and where it resumed."""
+
+    def __init__(self, processes: TrainingProcesses, tracker: LearningTracker, spec: TrainSpec) -> None:
+        self.processes, self.tracker, self.spec = processes, tracker, spec
+        self.incarnation = 0
+        self.defer_restarts = spec.mode == "sync"  # fly_faults: a new sync incarnation joins between episodes
+        self.restarts: list[dict[str, Any]] = []
+        self._killed_at: float | None = None
+
+    @property
+    def link_id(self) -> int:
+        return self.processes.learner_link_id
+
+    def child(self) -> Child | None:
+        return self.processes.learner()
+
+    def spawn(self, first: bool = True) -> None:
+        # an explicit incarnation, so the orchestrator can tell this one's reports from the last's
+        self.incarnation = max(time.time_ns() // 1000, self.incarnation + 1)
+        again = (["--resume"] if self.spec.resume else []) if first else ["--resume-if-present"]
+        self.processes.spawn_learner([*self.spec.learner_args, *again, "--incarnation", str(self.incarnation)])
+
+    async def kill(self) -> None:
+        child = self.child()
+        if child is None or not child.alive():
+            return
+        self._killed_at = time.monotonic()
+        child.signal(signal.SIGKILL)
+        await asyncio.to_thread(child.proc.wait)  # reaping a process with Zenoh's threads takes ms
+
+    async def restart(self) -> None:
+        """Kill the learner if it runs, start a new incarnation, and wait until it reports;
+        SwarmError if it does not within the swarm's ready timeout."""
+        await self.kill()
+        down = self._killed_at if self._killed_at is not None else time.monotonic()
+        self._killed_at = None
+        self.spawn(first=False)
+        t0, me, tr = time.monotonic(), self.incarnation, self.tracker
+        await tr.wait(lambda: tr.incarnation == me, "the restarted learner did not come up",
+                      self.spec.swarm.ready_timeout_s, self.processes.exited)
+        self.restarts.append({"incarnation": me, "down_s": round(time.monotonic() - down, 3),
+                              "start_s": round(time.monotonic() - t0, 3),
+                              "resumed_version": tr.learner["version"], "resumed_episode": tr.learner["episode"]})
+
+
+def check_train_plan(plan, episodes: int, periods: int | None, source: str = "<plan>") -> None:
+    """`check_fly_plan` for a training swarm: episodes of --episodes, and the learner a target."""
+    check_fly_plan(plan, episodes, periods, source, learner=True)
+
+
+@dataclass
+class _Run:
+    """What the training loop keeps: the episodes flown, their next number, the re-flown."""
+
+    accounts: list[EpisodeAccount] = field(default_factory=list)
+    next_number: int = 0
+    reflown: int = 0
+
+
 async def swarm_train(spec: TrainSpec) -> dict[str, Any]:
     """Bring the learning swarm up, train, take everything down; the report."""
     sw = spec.swarm
+    plan = sw.faults if sw.faults is not None and sw.faults.faults else None
+    if plan is not None:
+        check_train_plan(plan, spec.episodes, None)  # before anything starts
     keys = Keys(sw.swarm)
     creds = sw.credentials or Credentials("dorl", secrets.token_urlsafe(18))
     processes = TrainingProcesses(sw, creds)
     observer = SwarmObserver(keys)
     tracker: LearningTracker | None = None
+    world = WorldProcess(processes, observer, spec.world_args,
+                         os.path.join(os.path.dirname(processes.socket_path), "world-state.json"), sw.ready_timeout_s)
     fly = FlySpec(swarm=sw, seeds=[], method="do-rl", world_args=spec.world_args,
                   episode_timeout_s=spec.episode_timeout_s)
-    accounts: list[EpisodeAccount] = []
+    run = _Run()
+    faults: FlyFaultInjector | None = None
+    learner_proc: LearnerProcess | None = None
     try:
         await processes.start_router()
         observer.open(processes.router_socket, creds, sw.lease_ms)
         tracker = LearningTracker(observer, keys)
+        learner_proc = LearnerProcess(processes, tracker, spec)
+        faults = FlyFaultInjector(processes, plan, world, learner_proc) if plan is not None else None
         t0 = time.monotonic()
-        processes.spawn_world(spec.world_args)
-        processes.spawn_learner(spec.learner_args)
+        world.spawn()
+        learner_proc.spawn()
         # the learner first: a learning drone fetches its weights as it starts
         await tracker.wait(lambda: tracker.learner is not None, "the learner did not come up", sw.ready_timeout_s,
                            processes.exited)
@@ -190,13 +371,23 @@ async def swarm_train(spec: TrainSpec) -> dict[str, Any]:
         startup_s = time.monotonic() - t0
         meter = processes.wire_meter()
         await asyncio.to_thread(meter.start)
-        first = tracker.learner["episode"]
+        first = run.next_number = tracker.learner["episode"]
         t1 = time.monotonic()
-        await _train(spec, observer, processes, tracker, fly, first, accounts)
+        if spec.mode == "sync":
+            await _train_sync(spec, observer, processes, tracker, fly, run, faults)
+        else:
+            await _train_async(spec, observer, processes, tracker, fly, run, faults)
+        await tracker.wait(lambda: tracker.done, "the learner did not finish its last update",
+                           spec.version_timeout_s, processes.exited)
         train_s = time.monotonic() - t1
+        sent = sum(_sent(a) for a in run.accounts)
+        await tracker.wait(lambda: sum(tracker.received_in(a.episode) for a in run.accounts) >= sent,
+                           "", SETTLE_S, processes.exited, fail=False)  # short of it: lost
         wire = await asyncio.to_thread(meter.wire_bytes)
         learner = dict(tracker.learner)
     finally:
+        if faults is not None:
+            await faults.close()
         if observer.session is not None:
             try:
                 observer.world_ctl(WorldCommand("stop"))
@@ -207,55 +398,79 @@ async def swarm_train(spec: TrainSpec) -> dict[str, Any]:
         processes.stop_children()
         await observer.close()
         await processes.close()
-    return _report(spec, accounts, learner, wire, startup_s, train_s, first)
+    return _report(spec, run, learner, tracker, wire, startup_s, train_s, first, faults, learner_proc)
 
 
-async def _train(spec: TrainSpec, observer: SwarmObserver, processes: TrainingProcesses, tracker: LearningTracker,
-                 fly: FlySpec, first: int, accounts: list[EpisodeAccount]) -> None:
-    if spec.mode == "sync":
-        await _train_sync(spec, observer, processes, tracker, fly, first, accounts)
-    else:
-        await _train_async(spec, observer, processes, tracker, fly, first, accounts)
-    await tracker.wait(lambda: tracker.done, "the learner did not finish its last update", spec.version_timeout_s,
-                       processes.exited)
+def _sent(acc: EpisodeAccount) -> int:
+    """Transitions the drones said they sent in the episode (a killed drone's are not known)."""
+    return sum(f.get("comm", {}).get("transitions", [0, 0])[0] for f in acc.flown.values())
+
+
+async def _fly(observer: SwarmObserver, processes: TrainingProcesses, fly: FlySpec, run: _Run, seed: int,
+               faults: FlyFaultInjector | None) -> None:
+    """One episode under the next number, flown with `seed`."""
+    if faults is not None and run.accounts:
+        # a restarted drone must see the others, and they it, before the episode it flies
+        reachable = [d for d in processes.alive_agents() if not faults.partitioned(d)]
+        await observer.wait_formed(reachable, fly.swarm.ready_timeout_s, processes.exited, fresh=True)
+    run.accounts.append(await _episode(observer, processes, fly, run.next_number, seed, faults))
+    run.next_number += 1
 
 
 async def _train_sync(spec: TrainSpec, observer: SwarmObserver, processes: TrainingProcesses,
-                      tracker: LearningTracker, fly: FlySpec, first: int, accounts: list[EpisodeAccount]) -> None:
-    """Batches of `envs` episodes, each flown with the newest version by every drone."""
+                      tracker: LearningTracker, fly: FlySpec, run: _Run, faults: FlyFaultInjector | None) -> None:
+    """Batches of `envs` episodes, each flown with the newest version by every drone; a batch
+    the learner lost with a killed incarnation is flown again (module docstring)."""
     drones, exited = spec.swarm.agents, processes.exited
-    k = first
-    while k < spec.episodes:
-        v = tracker.version
+    while True:
+        learned, v, inc = tracker.learner["episode"], tracker.version, tracker.incarnation
+        if learned >= spec.episodes:
+            return
         await tracker.wait(lambda: all(tracker.drones.get(d, -1) >= v for d in drones),
                            f"the drones did not all install version {v}", spec.version_timeout_s, exited)
-        for _ in range(min(spec.envs, spec.episodes - k)):
-            accounts.append(await _episode(observer, processes, fly, k, episode_seed(spec.seed, k)))
-            k += 1
-        if k < spec.episodes:
-            await tracker.wait(lambda: tracker.version > v and tracker.learner["episode"] >= k,
-                               f"the learner did not publish a version after episode {k}", spec.version_timeout_s,
-                               exited)
+        size = min(spec.envs, spec.episodes - learned)
+        flown = 0
+        while flown < size and tracker.incarnation == inc:
+            await _fly(observer, processes, fly, run, episode_seed(spec.seed, learned + flown), faults)
+            flown += 1
+        await tracker.wait(lambda: tracker.incarnation != inc or tracker.learner["episode"] >= learned + size,
+                           f"the learner did not learn from episodes {learned}..{learned + size - 1}",
+                           spec.version_timeout_s, exited)
+        if tracker.incarnation != inc:  # a new incarnation: what it resumed at says what was lost
+            run.reflown += max(0, learned + flown - tracker.learner["episode"])
 
 
 async def _train_async(spec: TrainSpec, observer: SwarmObserver, processes: TrainingProcesses,
-                       tracker: LearningTracker, fly: FlySpec, first: int, accounts: list[EpisodeAccount]) -> None:
+                       tracker: LearningTracker, fly: FlySpec, run: _Run, faults: FlyFaultInjector | None) -> None:
     """Episode after episode until the learner has learned from `episodes` of them: episodes whose
-    transitions it dropped as stale do not count, so the swarm flies more than that."""
-    k = first
+    transitions it dropped as stale, or lost, do not count, so the swarm flies more than that."""
     progress, since = tracker.learner["episode"], time.monotonic()
     while not tracker.done:
-        accounts.append(await _episode(observer, processes, fly, k, episode_seed(spec.seed, k)))
-        k += 1
+        await _fly(observer, processes, fly, run, episode_seed(spec.seed, run.next_number), faults)
         if tracker.learner["episode"] > progress:
             progress, since = tracker.learner["episode"], time.monotonic()
         elif time.monotonic() - since > spec.version_timeout_s:
             raise SwarmError(f"the learner learned from no episode in {spec.version_timeout_s:.0f}s of flying "
-                             f"(at episode {progress}, {k} flown; its counts: {tracker.learner})")
+                             f"(at episode {progress}, {len(run.accounts)} flown; its counts: {tracker.learner})")
 
 
-def _report(spec: TrainSpec, accounts: list[EpisodeAccount], learner: dict[str, Any], wire, startup_s: float,
-            train_s: float, first: int) -> dict[str, Any]:
+def _transitions(run: _Run, tracker: LearningTracker) -> dict[str, Any]:
+    sent = {a.episode: _sent(a) for a in run.accounts}
+    got = {e: tracker.received_in(e) for e in sent}
+    lost = {e: sent[e] - got[e] for e in sent if sent[e] > got[e]}
+    return {"sent": sum(sent.values()), "received": sum(got.values()), "lost": sum(lost.values()),
+            "lost_by_episode": {str(e): n for e, n in sorted(lost.items())},
+            "lost_with_learner": tracker.lost_with_learner(),
+            "counted": "sent: what the drones reported sending; received: what the learner reported "
+                       "receiving (all its incarnations); lost: the difference, per episode (never reached "
+                       "a learner); lost_with_learner: received by a killed incarnation, of episodes no "
+                       "incarnation learned from (they died in its buffer)"}
+
+
+def _report(spec: TrainSpec, run: _Run, learner: dict[str, Any], tracker: LearningTracker, wire,
+            startup_s: float, train_s: float, first: int, faults: FlyFaultInjector | None,
+            learner_proc: LearnerProcess) -> dict[str, Any]:
+    accounts = run.accounts
     timeouts: dict[str, int] = {}
     for acc in accounts:
         for flown in acc.flown.values():
@@ -267,6 +482,7 @@ def _report(spec: TrainSpec, accounts: list[EpisodeAccount], learner: dict[str, 
         "drones": len(spec.swarm.agents),
         "episodes": learner["episode"],
         "episodes_flown": flown,
+        "episodes_reflown": run.reflown,
         "first_episode": first,
         "updates": learner["updates"],
         "version": learner["version"],
@@ -274,7 +490,11 @@ def _report(spec: TrainSpec, accounts: list[EpisodeAccount], learner: dict[str, 
         "episodes_per_s": flown / train_s if train_s > 0 else None,
         "startup_s": startup_s,
         "communication": _communication(accounts, wire),
-        "learner": {k: learner.get(k) for k in ("refused", "stale", "masked", "episodes_empty")},
+        "learner": tracker.counts(),
+        "transitions": _transitions(run, tracker),
+        "learner_restarts": list(learner_proc.restarts),
+        "learner_incarnations": len(tracker.incarnations),
         "missing": sum(len(m) for a in accounts for m in (a.world or {}).get("missing", {}).values()),
         "timeouts": timeouts,
+        "faults": [r.to_json() for r in faults.records] if faults is not None else [],
     }

@@ -2,23 +2,23 @@
 # --build-arg EXTRAS=[learner]). Async: drones never wait for it; it updates on every
 # learner.envs episodes it has whole, publishes each version and keeps serving the latest after
 # the last one (delete the job then). Its run folder (train.csv, eval.csv, checkpoint.pt,
-# policy.npz) is on the dorl-runs volume. A Job, not a Deployment: the learner refuses to start
-# over a run folder without --resume, and --resume refuses an empty one, so after a crash
-# re-create the job with --resume added (the run goes on from its checkpoint).
+# policy.npz) is on the dorl-runs volume. --resume-if-present: a learner that crashed and is
+# restarted (the Job's OnFailure policy) resumes from the checkpoint it wrote after its last
+# update and re-publishes that version; the drones fly on with the weights they hold meanwhile.
 apiVersion: batch/v1
 kind: Job
 metadata:
   name: dorl-learner
 spec:
-  backoffLimit: 0
+  backoffLimit: 6
   template:
     spec:
-      restartPolicy: Never
+      restartPolicy: OnFailure
       containers:
         - name: learner
           image: dorl-runtime:learner
           args: ["learner", "--connect", "tcp/dorl-router:7447", "--swarm", "train", "--set", "drones=16",
-                 "--episodes", "5000", "--out", "/runs/do-rl-swarm"]
+                 "--episodes", "5000", "--out", "/runs/do-rl-swarm", "--resume-if-present"]
           envFrom:
             - secretRef: { name: dorl-swarm-credentials }
           volumeMounts:
