@@ -57,6 +57,8 @@ def test_sync_swarm_training_learns_what_dorl_train_learns(tmp_path):
     assert report["learner"] == {"refused": {}, "stale": 0, "masked": 0, "episodes_empty": 0}
     assert report["timeouts"] == {} and report["missing"] == 0
     assert report["episodes_per_s"] > 0
+    lat = report["weights_latency"]
+    assert lat["versions"] >= 1 and 0 <= lat["mean_s"] <= lat["max_s"], "version 1 reached every drone, and when"
     assert not processes_mentioning(str(tmp_path / "swarm"))
 
 

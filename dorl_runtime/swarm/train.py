@@ -60,6 +60,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from dorl_runtime.agent.envelope import EnvelopeRejected, Kind, open_envelope, unpack_map
@@ -164,6 +165,11 @@ class LearningTracker:
         self.learned: set[int] = set()  # the episodes some incarnation's update learned from
         self.done = False
         self.drones: dict[int, int] = {}  # drone → the version it holds
+        # when (monotonic, here) each version's publication and each drone's install were heard of:
+        # the time from a new version to the last drone acting on it (drones install between
+        # episodes and act on it from their next decision)
+        self.published_at: dict[int, float] = {}
+        self.installed_at: dict[int, dict[int, float]] = {}
         self.rejected = 0  # learner reports that were not
         self._changed = asyncio.Event()
         self._drone_q = observer.listen()
@@ -185,6 +191,7 @@ class LearningTracker:
             body = await self._drone_q.get()
             if not body.get("world") and body.get("ev") == "weights" and type(body.get("version")) is int:
                 self.drones[body["agent"]] = max(self.drones.get(body["agent"], -1), body["version"])
+                self.installed_at.setdefault(body["version"], {}).setdefault(body["agent"], time.monotonic())
                 self._poke()
 
     async def _pump_learner(self) -> None:
@@ -215,7 +222,18 @@ class LearningTracker:
                 self.received[key] = max(self.received.get(key, 0), pair[1])  # cumulative: a lost report is made good
         if body["ev"] == "weights":
             self.learned.update(e for e in body.get("episodes", []) if type(e) is int)
+            self.published_at.setdefault(body["version"], time.monotonic())
         self.done = self.done or body["ev"] == "done"
+
+    def weights_latency(self, drones: list[int]) -> dict[str, Any]:
+        """Seconds from the learner's report of a new version to the last drone's report that it
+        installed it, over the versions every drone installed (both reports heard here, on one
+        clock; version 0, the start, excluded)."""
+        waits = [max(self.installed_at[v][d] for d in drones) - t for v, t in sorted(self.published_at.items())
+                 if v > 0 and all(d in self.installed_at.get(v, {}) for d in drones)]
+        return {"versions": len(waits), "mean_s": float(np.mean(waits)) if waits else None,
+                "max_s": float(np.max(waits)) if waits else None,
+                "counted": "learner's version report → the last drone's install report, at the orchestrator"}
 
     def lost_with_learner(self) -> int:
         """Transitions a replaced (killed) incarnation had received, of episodes no incarnation
@@ -494,6 +512,7 @@ def _report(spec: TrainSpec, run: _Run, learner: dict[str, Any], tracker: Learni
         "transitions": _transitions(run, tracker),
         "learner_restarts": list(learner_proc.restarts),
         "learner_incarnations": len(tracker.incarnations),
+        "weights_latency": tracker.weights_latency(list(spec.swarm.agents)),
         "missing": sum(len(m) for a in accounts for m in (a.world or {}).get("missing", {}).values()),
         "timeouts": timeouts,
         "faults": [r.to_json() for r in faults.records] if faults is not None else [],
