@@ -10,7 +10,7 @@ from pathlib import Path
 
 from dorl_runtime.cli.epos_options import add_epos_options, epos_config_from_args
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.cli.swarm_checks import check_log_dir, stop_on_signals
+from dorl_runtime.cli.swarm_checks import check_log_dir, read_fault_plan, stop_on_signals
 from dorl_runtime.cli.swarm_fly import add_fly_parser
 from dorl_runtime.cli.swarm_train import add_train_parser
 
@@ -183,7 +183,6 @@ def run_remote(args: argparse.Namespace) -> int:
 def run_up(args: argparse.Namespace) -> int:
     # the orchestrator (asyncio, Zenoh session, agent runtime): ~100 ms of import every `dorl` would pay
     import asyncio
-    from dorl_runtime.swarm.faults import FaultPlanError, load_plan
     from dorl_runtime.swarm.orchestrator import swarm_up
     from dorl_runtime.swarm.report import render_text
     from dorl_runtime.swarm.scenario_dataset import dataset_from_scenario
@@ -200,12 +199,7 @@ def run_up(args: argparse.Namespace) -> int:
             raise UserError(f"--{name}: {len(value)} values, but the dataset has {n_files} agents (one each)")
     epos = epos_config_from_args(args, timeout=args.epos_timeout)
     _check_dataset(args, dataset)
-    try:
-        plan = load_plan(args.faults, agents) if args.faults else None
-    except FaultPlanError as err:
-        raise UserError(str(err)) from None
-    except UnicodeDecodeError as err:
-        raise UserError(f"{args.faults}: not UTF-8 text (byte 0x{err.object[err.start]:02x} at offset {err.start})") from None
+    plan = read_fault_plan(args.faults, agents) if args.faults else None
     if plan is not None:
         _check_plan_runs(args.faults, plan, args.runs)
     spec = SwarmSpec(

@@ -18,6 +18,23 @@ def check_log_dir(log_dir: str | None) -> None:
         raise UserError(f"--log-dir {log_dir}: not writable")
 
 
+def read_fault_plan(path: str, agents: list, check=None, flying: bool = False):
+    """A --faults plan, read and checked (`check(plan)` may raise FaultPlanError too) before
+    anything starts; every problem one UserError naming the file."""
+    # the plan reader (it brings the orchestrator's fault modules): paid by --faults only
+    from dorl_runtime.swarm.faults import FaultPlanError, load_plan
+
+    try:
+        plan = load_plan(path, agents, flying=flying)
+        if check is not None:
+            check(plan)
+    except FaultPlanError as err:
+        raise UserError(str(err)) from None
+    except UnicodeDecodeError as err:
+        raise UserError(f"{path}: not UTF-8 text (byte 0x{err.object[err.start]:02x} at offset {err.start})") from None
+    return plan
+
+
 def stop_on_signals() -> None:
     # Ctrl-C and SIGTERM both stop the swarm cleanly, even when this process was started
     # with SIGINT ignored (a background job of a non-interactive shell inherits that).

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from dorl_runtime.cli.config_options import add_config_options, config_from_args
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.cli.swarm_checks import check_log_dir, stop_on_signals
+from dorl_runtime.cli.swarm_checks import check_log_dir, read_fault_plan, stop_on_signals
 
 FLY_METHODS = ("do-rl", "epos", "greedy")
 
@@ -96,18 +96,11 @@ def _fault_plan(args: argparse.Namespace, cfg):
     anything starts."""
     if not args.faults:
         return None
-    # the plan reader and its checks (they bring the orchestrator's modules, Zenoh): paid by --faults only
-    from dorl_runtime.swarm.faults import FaultPlanError, load_plan
+    # the fly plan's checks (they bring the orchestrator's modules, Zenoh): paid by --faults only
     from dorl_runtime.swarm.fly_faults import check_fly_plan
 
-    try:
-        plan = load_plan(args.faults, list(range(cfg.drones)), flying=True)
-        check_fly_plan(plan, args.seeds, cfg.periods, args.faults)
-    except FaultPlanError as err:
-        raise UserError(str(err)) from None
-    except UnicodeDecodeError as err:
-        raise UserError(f"{args.faults}: not UTF-8 text (byte 0x{err.object[err.start]:02x} at offset {err.start})") from None
-    return plan
+    return read_fault_plan(args.faults, list(range(cfg.drones)),
+                           lambda plan: check_fly_plan(plan, args.seeds, cfg.periods, args.faults), flying=True)
 
 
 def run_fly(args: argparse.Namespace) -> int:

@@ -10,7 +10,7 @@ import tempfile
 from pathlib import Path
 
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.cli.swarm_checks import check_log_dir, stop_on_signals
+from dorl_runtime.cli.swarm_checks import check_log_dir, read_fault_plan, stop_on_signals
 
 
 def add_train_parser(ssub: argparse._SubParsersAction) -> None:
@@ -79,18 +79,12 @@ def _fault_plan(args: argparse.Namespace, cfg, learner):
     anything starts."""
     if not args.faults:
         return None
-    # the plan reader and its checks (they bring the orchestrator's modules, Zenoh): paid by --faults only
-    from dorl_runtime.swarm.faults import FaultPlanError, load_plan
+    # the training plan's checks (they bring the orchestrator's modules, Zenoh): paid by --faults only
     from dorl_runtime.swarm.train import check_train_plan
 
-    try:
-        plan = load_plan(args.faults, list(range(cfg.drones)), flying=True)
-        check_train_plan(plan, learner.episodes, cfg.periods, args.faults)
-    except FaultPlanError as err:
-        raise UserError(str(err)) from None
-    except UnicodeDecodeError as err:
-        raise UserError(f"{args.faults}: not UTF-8 text (byte 0x{err.object[err.start]:02x} at offset {err.start})") from None
-    return plan
+    return read_fault_plan(args.faults, list(range(cfg.drones)),
+                           lambda plan: check_train_plan(plan, learner.episodes, cfg.periods, args.faults),
+                           flying=True)
 
 
 def run_train(args: argparse.Namespace) -> int:

@@ -410,8 +410,10 @@ async def run_learner(opts: LearnerOptions) -> int:
                 declared.append(session.declare_subscriber(keys.learn_transition_all, inbox.bridge("transition")))
                 if opts.world_metrics:
                     declared.append(session.declare_subscriber(keys.world_report, inbox.bridge("world")))
-                service.start()
+                # The queryable before the first publication and its report: whoever hears of a
+                # version must find it there (queries wait in the loop's queue until it serves).
                 declared.append(session.declare_queryable(keys.learn_latest, _query_bridge(loop, queue)))
+                service.start()
                 # The token last, once version `service.version` is out: whoever sees us alive can fetch it.
                 declared.append(session.liveliness().declare_token(keys.learn_alive(incarnation)))
                 log.info("learner up", incarnation=incarnation, mode=opts.mode, version=service.version,

@@ -23,6 +23,18 @@ headers). What crosses the site link: EPOS and observation-round messages betwee
 different sites, site B's flights to the world and its readings back, episode starts, and the
 reports of site B's drones to the trigger, plus Zenoh's own keep-alives and declarations.
 
+The two-site swarm also trains (`train_two_sites`, `swarm train`'s orchestrator, swarm/train.py,
+on these processes): the learner runs beside the router of one site — B by default, so that the
+transitions of site A's drones and the weights they install cross the link — and in `--sync`
+mode the run learns exactly what `dorl train` learns, the delay notwithstanding. Then the link
+also carries the transitions of the other site's drones to the learner, each new version of
+the weights to them, and the learner's reports to the trigger.
+
+    report = await train_two_sites(TrainSpec(swarm=SwarmSpec(None, [0, 1, 2, 3], EposConfig(), agent_args=[
+                                                 "--method", "do-rl", "--train", ...]), episodes=4, seed=0,
+                                             envs=2, mode="sync", world_args=[...], learner_args=[...]),
+                                   sites=([0, 2], [1, 3]), delay_ms=20)
+
 Everything lives in one scratch folder `<tmp>/dorl-<swarm>-*` with an owner record and the
 namespace ledger, so a SIGKILLed run's namespaces are removed by the next swarm that starts
 (`processes.reap_dead_runs`); on every normal or failing exit the processes, the relay, the
@@ -49,7 +61,10 @@ from dorl_runtime.swarm.netns import SiteLink, Topology, join_namespaces, netem_
 from dorl_runtime.swarm.processes import NETNS_LEDGER, NETNS_ROUTER_PORT, OWNER_FILE, RELAY_PORT, owner_record, reap_dead_runs
 from dorl_runtime.swarm.relay import DelayRelay
 from dorl_runtime.swarm.spec import SwarmError
+from dorl_runtime.swarm.train import TrainSpec, swarm_train
 from dorl_runtime.swarm.wirebytes import LinkMeter
+
+SITE_NAMES = ("a", "b")
 
 
 @dataclass
@@ -115,6 +130,13 @@ class TwoSites:
         return f"unixsock-stream/{self.socket_path}"
 
     async def start(self) -> None:
+        """Both routers, the world and every drone (a flying swarm)."""
+        await self.start_routers()
+        self.spawn_world(self.spec.world_args)
+        self.spawn_drones()
+
+    async def start_routers(self) -> None:
+        """The namespaces, the site link (delayed) and both routers, up and joined."""
         spec = self.spec
         self.site_a.__enter__()
         self.site_b.__enter__()
@@ -134,15 +156,35 @@ class TwoSites:
         await self._router("router-a", self.site_a, ["--listen", f"tcp/0.0.0.0:{port}",
                                                      "--listen", self.trigger_endpoint])
         await self._router("router-b", self.site_b, ["--listen", f"tcp/0.0.0.0:{port}", "--connect", upstream])
-        self.children.spawn("world", dorl_command(
-            "world", "--swarm", spec.swarm, "--connect", f"tcp/127.0.0.1:{port}", "--lease-ms", str(spec.lease_ms),
-            *spec.world_args), env=self._env(), netns=self.site_a.router_ns)
+
+    def spawn_world(self, args: list[str]) -> Child:
+        """The world service beside router A, with `args` (--config/--set, and --state/--incarnation
+        when the orchestrator restarts it)."""
+        return self._beside_router("world", "a", dorl_command("world", *self._joining(), *args))
+
+    def spawn_drones(self) -> None:
+        spec = self.spec
         for site in (self.site_a, self.site_b):
             for drone, link in site.links.items():
                 argv = [sys.executable, "-m", "dorl_runtime.agent", "--id", str(drone), "--swarm", spec.swarm,
-                        "--connect", f"tcp/{link.router_addr}:{port}", "--lease-ms", str(spec.lease_ms),
+                        "--connect", f"tcp/{link.router_addr}:{NETNS_ROUTER_PORT}", "--lease-ms", str(spec.lease_ms),
                         *spec.agent_args]
                 self.children.spawn(f"drone-{drone}", argv, env=self._env(), netns=link.netns)
+
+    def _joining(self) -> list[str]:
+        """The options of a service beside a router: the swarm, that router, the lease."""
+        return ["--swarm", self.spec.swarm, "--connect", f"tcp/127.0.0.1:{NETNS_ROUTER_PORT}",
+                "--lease-ms", str(self.spec.lease_ms)]
+
+    def _beside_router(self, name: str, site: str, argv: list[str]) -> Child:
+        ns = {"a": self.site_a, "b": self.site_b}[site].router_ns
+        return self.children.spawn(name, argv, env=self._env(), netns=ns)
+
+    def world(self) -> Child | None:
+        return self.children.get("world")
+
+    def agent(self, drone: int) -> Child | None:
+        return self.children.get(f"drone-{drone}")
 
     async def _router(self, name: str, site: Topology, listen_connect: list[str]) -> Child:
         argv = dorl_command("router", "--lease-ms", str(self.spec.lease_ms), *listen_connect)
@@ -178,13 +220,53 @@ class TwoSites:
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 
+class TrainingSites(TwoSites):
+    """Two sites as the processes of a learning swarm: the interface of swarm/train.py's
+    TrainingProcesses that `swarm_train` drives, with the learner beside the router of
+    `learner_site` (its link to that router is the namespace's loopback, so what it exchanges
+    with the drones of the other site is what crosses the site link). No fault plan: the
+    injector acts on the links of one topology."""
+
+    def __init__(self, spec: SitesSpec, learner_site: str = "b") -> None:
+        if learner_site not in SITE_NAMES:
+            raise ValueError(f"learner_site={learner_site!r}: choose one of {', '.join(SITE_NAMES)}")
+        super().__init__(spec)
+        self.learner_site = learner_site
+        self.counters: _Counters | None = None
+
+    @property
+    def router_socket(self) -> str:
+        return self.trigger_endpoint
+
+    async def start_router(self) -> None:
+        await self.start_routers()
+
+    def spawn_agents(self) -> None:
+        self.spawn_drones()
+
+    def spawn_learner(self, args: list[str]) -> Child:
+        return self._beside_router("learner", self.learner_site, dorl_command("learner", *self._joining(), *args))
+
+    def learner(self) -> Child | None:
+        return self.children.get("learner")
+
+    def wire_meter(self) -> _Counters:
+        self.counters = _Counters(self)
+        return self.counters
+
+    def stop_children(self) -> None:
+        self.children.stop_all()
+
+
 class _Counters:
-    """The kernel's byte counters of every link, from formation to the end."""
+    """The kernel's byte counters of every link, from formation to the end; `wire_bytes` (the
+    drones' links) also keeps the site link's count in `link`, read at the same moment."""
 
     def __init__(self, sites: TwoSites) -> None:
         self.sites = sites
         self.drones = [LinkMeter(sites.site_a.link_bytes), LinkMeter(sites.site_b.link_bytes)]
         self.link_first = (0, 0)
+        self.link: dict[str, int] | None = None
 
     def start(self) -> None:
         for m in self.drones:
@@ -193,6 +275,7 @@ class _Counters:
 
     def wire_bytes(self) -> dict[str, Any]:
         parts = [m.wire_bytes() for m in self.drones]
+        self.link = self.link_bytes()
         out: dict[str, Any] = {"source": "veth"}
         for key in ("router_to_agents", "agents_to_router", "total"):
             out[key] = sum(p[key] for p in parts)
@@ -203,6 +286,21 @@ class _Counters:
         a_to_b -= self.link_first[0]
         b_to_a -= self.link_first[1]
         return {"a_to_b": a_to_b, "b_to_a": b_to_a, "total": a_to_b + b_to_a}
+
+
+def _sites_report(spec: SitesSpec, sites: TwoSites, link: dict[str, int], until: str,
+                  learner_site: str | None = None) -> dict[str, Any]:
+    """The report's `sites`: who ran where, and what crossed the link from formation to `until`."""
+    out: dict[str, Any] = {}
+    for name, drones, topo in zip(SITE_NAMES, spec.sites, (sites.site_a, sites.site_b)):
+        out[name] = {"drones": sorted(drones), "world": name == "a",
+                     "namespaces": [topo.router_ns, *(topo.agent_ns(d) for d in sorted(drones))]}
+        if learner_site is not None:
+            out[name]["learner"] = name == learner_site
+    out["link"] = {**link, "delay_ms": spec.delay_ms, "shaped_by": sites.shaped_by,
+                   "counted": "interface counters of site A's end of the veth between the two routers' "
+                              f"namespaces (frames, headers included), from formation to {until}"}
+    return out
 
 
 async def fly_two_sites(spec: SitesSpec) -> dict[str, Any]:
@@ -224,14 +322,38 @@ async def fly_two_sites(spec: SitesSpec) -> dict[str, Any]:
         comm = report["communication"]
         comm.pop("wire_bytes_note", None)
         comm["wire_bytes"] = await asyncio.to_thread(counters.wire_bytes)
-        link = await asyncio.to_thread(counters.link_bytes)
     finally:
         await sites.close()
-    report["sites"] = {
-        "a": {"drones": sorted(spec.sites[0]), "world": True},
-        "b": {"drones": sorted(spec.sites[1]), "world": False},
-        "link": {**link, "delay_ms": spec.delay_ms, "shaped_by": sites.shaped_by,
-                 "counted": "interface counters of site A's end of the veth between the two routers' "
-                            "namespaces (frames, headers included), from formation to the last report"},
-    }
+    report["sites"] = _sites_report(spec, sites, counters.link, "the last report")
+    return report
+
+
+def sites_of_training(spec: TrainSpec, sites: tuple[list[int], list[int]], delay_ms: float) -> SitesSpec:
+    """The two sites a training swarm's processes run on: its drones split as `sites`, its
+    drones' and world's arguments, its swarm name, lease and bounds."""
+    sw = spec.swarm
+    if sw.faults is not None and sw.faults.faults:
+        raise ValueError("a fault plan on two sites is not supported: its injector acts on one topology's links")
+    if sorted(sites[0] + sites[1]) != sorted(sw.agents):
+        raise ValueError(f"sites={sites}: must split the swarm's drones {sorted(sw.agents)}, each once")
+    return SitesSpec(sites=sites, seeds=[], method="do-rl", delay_ms=delay_ms, lease_ms=sw.lease_ms,
+                     agent_args=["--epos-timeout", str(sw.epos_timeout_s), *sw.agent_args],
+                     world_args=list(spec.world_args), ready_timeout_s=sw.ready_timeout_s,
+                     episode_timeout_s=spec.episode_timeout_s, log_dir=sw.log_dir, swarm=sw.swarm)
+
+
+async def train_two_sites(spec: TrainSpec, sites: tuple[list[int], list[int]], delay_ms: float = 20.0,
+                          learner_site: str = "b") -> dict[str, Any]:
+    """Train `spec` on two sites (the world at A, the learner at `learner_site`), triggered
+    through router A; `swarm_train`'s report plus what crossed between the sites."""
+    site_spec = sites_of_training(spec, sites, delay_ms)
+    processes = TrainingSites(site_spec, learner_site)
+    if spec.swarm.credentials is not None:
+        processes.credentials = spec.swarm.credentials
+    try:
+        report = await swarm_train(spec, processes)
+    finally:
+        await processes.close()  # swarm_train closes it too; this covers a failure before it starts
+    report["sites"] = _sites_report(site_spec, processes, processes.counters.link,
+                                    "the learner's last update", learner_site)
     return report

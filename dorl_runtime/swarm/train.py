@@ -353,15 +353,19 @@ class _Run:
     reflown: int = 0
 
 
-async def swarm_train(spec: TrainSpec) -> dict[str, Any]:
-    """Bring the learning swarm up, train, take everything down; the report."""
+async def swarm_train(spec: TrainSpec, processes: TrainingProcesses | None = None) -> dict[str, Any]:
+    """Bring the learning swarm up, train, take everything down; the report. `processes`: where
+    the router(s), world, learner and drones run, not started yet — TrainingProcesses' interface
+    (default: TrainingProcesses of `spec.swarm` on this machine; swarm/sites.py passes two sites').
+    Its `credentials` are the swarm's, and it is closed on the way out."""
     sw = spec.swarm
     plan = sw.faults if sw.faults is not None and sw.faults.faults else None
     if plan is not None:
         check_train_plan(plan, spec.episodes, None)  # before anything starts
     keys = Keys(sw.swarm)
-    creds = sw.credentials or Credentials("dorl", secrets.token_urlsafe(18))
-    processes = TrainingProcesses(sw, creds)
+    if processes is None:
+        processes = TrainingProcesses(sw, sw.credentials or Credentials("dorl", secrets.token_urlsafe(18)))
+    creds = processes.credentials
     observer = SwarmObserver(keys)
     tracker: LearningTracker | None = None
     world = WorldProcess(processes, observer, spec.world_args,
