@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
+from dorl_runtime.agent.bridges import liveliness_bridge, sample_bridge
 from dorl_runtime.agent.flight import FlightLoop, FlightTimeouts
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.learning import DroneLearning, LearningError
@@ -85,30 +86,6 @@ class ZenohDriver:
         self._timers.clear()
 
 
-def _bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, channel: str):
-    """A Zenoh callback that only copies the sample and hands it to the loop."""
-
-    def callback(sample) -> None:
-        try:
-            item = (channel, str(sample.key_expr), bytes(sample.payload.to_bytes()))
-            loop.call_soon_threadsafe(queue.put_nowait, item)
-        except RuntimeError:  # the loop is closed: the process is shutting down
-            pass
-
-    return callback
-
-
-def _liveliness_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
-    def callback(sample) -> None:
-        try:
-            item = ("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.DELETE)
-            loop.call_soon_threadsafe(queue.put_nowait, item)
-        except RuntimeError:
-            pass
-
-    return callback
-
-
 def _sense_via(session, key: str, timeout_s: float):
     """The world's answer to one flight: a get on world/sense, run on a worker thread (a get
     blocks until its replies are in; the loop must go on serving EPOS meanwhile)."""
@@ -155,17 +132,17 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: Dr
                                 on_episode=learning.on_episode if learning else None)
         try:
             if learning is not None:  # weights first: a drone that others see alive can fly
-                declared.append(session.declare_subscriber(keys.learn_weights, _bridge(loop, queue, "weights")))
+                declared.append(session.declare_subscriber(keys.learn_weights, sample_bridge(loop, queue, "weights")))
                 await _fetch_weights(session, keys.learn_latest, learning, opts.weights_timeout_s)
             if flight is not None:
-                declared.append(session.declare_subscriber(keys.world_episode, _bridge(loop, queue, "world")))
-            declared.append(session.declare_subscriber(keys.epos_inbox(rt.name), _bridge(loop, queue, "epos")))
-            declared.append(session.declare_subscriber(keys.ctl, _bridge(loop, queue, "ctl")))
-            declared.append(session.declare_subscriber(keys.share_all, _bridge(loop, queue, "share")))
+                declared.append(session.declare_subscriber(keys.world_episode, sample_bridge(loop, queue, "world")))
+            declared.append(session.declare_subscriber(keys.epos_inbox(rt.name), sample_bridge(loop, queue, "epos")))
+            declared.append(session.declare_subscriber(keys.ctl, sample_bridge(loop, queue, "ctl")))
+            declared.append(session.declare_subscriber(keys.share_all, sample_bridge(loop, queue, "share")))
             # The token last, after the inbox exists: whoever sees us alive can reach us.
             declared.append(session.liveliness().declare_token(keys.alive(rt.name, incarnation)))
             declared.append(session.liveliness().declare_subscriber(
-                keys.alive_all, _liveliness_bridge(loop, queue), history=True))
+                keys.alive_all, liveliness_bridge(loop, queue), history=True))
             if brain is not None:
                 log.info("drone up", incarnation=incarnation, method=brain.method)
             else:

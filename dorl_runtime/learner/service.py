@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from dorl_runtime.agent.bridges import query_bridge
 from dorl_runtime.agent.envelope import Envelope, EnvelopeRejected, Kind, open_envelope, pack_map, unpack_map
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.learning_protocol import LEARNER_SENDER, Transition, Weights
@@ -375,16 +376,6 @@ class _Inbox:
             self.waiting -= len(payload)
 
 
-def _query_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
-    def callback(query) -> None:
-        try:
-            loop.call_soon_threadsafe(queue.put_nowait, ("latest", "", query))
-        except RuntimeError:  # the loop is closed: finalize the query so its querier is not kept waiting
-            query.drop()
-
-    return callback
-
-
 async def run_learner(opts: LearnerOptions) -> int:
     log = get_logger("dorl.learner").bind(swarm=opts.swarm)
     keys = Keys(opts.swarm)
@@ -412,7 +403,7 @@ async def run_learner(opts: LearnerOptions) -> int:
                     declared.append(session.declare_subscriber(keys.world_report, inbox.bridge("world")))
                 # The queryable before the first publication and its report: whoever hears of a
                 # version must find it there (queries wait in the loop's queue until it serves).
-                declared.append(session.declare_queryable(keys.learn_latest, _query_bridge(loop, queue)))
+                declared.append(session.declare_queryable(keys.learn_latest, query_bridge(loop, queue, "latest")))
                 service.start()
                 # The token last, once version `service.version` is out: whoever sees us alive can fetch it.
                 declared.append(session.liveliness().declare_token(keys.learn_alive(incarnation)))

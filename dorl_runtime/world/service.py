@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from dorl_runtime.agent.bridges import liveliness_bridge, query_bridge, sample_bridge
 from dorl_runtime.agent.commands import CTL_SENDER
 from dorl_runtime.agent.envelope import MAX_PAYLOAD, Envelope, EnvelopeRejected, Kind, open_envelope, pack_map
 from dorl_runtime.agent.keys import Keys
@@ -334,38 +335,6 @@ def check_start_fits(core: WorldCore) -> None:
 # --- the Zenoh driver ---------------------------------------------------------------------------
 
 
-def _sample_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, channel: str):
-    def callback(sample) -> None:
-        try:
-            loop.call_soon_threadsafe(queue.put_nowait, (channel, bytes(sample.payload.to_bytes())))
-        except RuntimeError:  # the loop is closed: the service is shutting down
-            pass
-
-    return callback
-
-
-def _liveliness_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
-    def callback(sample) -> None:
-        try:
-            loop.call_soon_threadsafe(queue.put_nowait, ("alive", str(sample.key_expr),
-                                                         sample.kind == zenoh.SampleKind.DELETE))
-        except RuntimeError:  # the loop is closed: the service is shutting down
-            pass
-
-    return callback
-
-
-def _query_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue):
-    def callback(query) -> None:
-        try:
-            payload = bytes(query.payload.to_bytes()) if query.payload is not None else b""
-            loop.call_soon_threadsafe(queue.put_nowait, ("sense", payload, query))
-        except RuntimeError:  # the loop is closed: finalize the query so its querier is not kept waiting
-            query.drop()
-
-    return callback
-
-
 async def run_world(opts: WorldOptions) -> int:
     log = get_logger("dorl.world").bind(swarm=opts.swarm)
     keys = Keys(opts.swarm)
@@ -389,11 +358,11 @@ async def run_world(opts: WorldOptions) -> int:
         try:
             if resumed:
                 service.resumed()
-            declared.append(session.declare_subscriber(keys.world_ctl, _sample_bridge(loop, queue, "ctl")))
+            declared.append(session.declare_subscriber(keys.world_ctl, sample_bridge(loop, queue, "ctl")))
             # before the queryable: a drone's flight is answered only once its departure would be seen
             declared.append(session.liveliness().declare_subscriber(
-                keys.alive_all, _liveliness_bridge(loop, queue), history=True))
-            declared.append(session.declare_queryable(keys.world_sense, _query_bridge(loop, queue)))
+                keys.alive_all, liveliness_bridge(loop, queue), history=True))
+            declared.append(session.declare_queryable(keys.world_sense, query_bridge(loop, queue, "sense")))
             # The token last, after the queryable exists: whoever sees the world alive can fly.
             declared.append(session.liveliness().declare_token(keys.world_alive(incarnation)))
             log.info("world up", incarnation=incarnation, drones=opts.cfg.drones, periods=opts.cfg.periods,
@@ -423,7 +392,7 @@ async def _serve(service: WorldService, keys: Keys, queue: asyncio.Queue, log) -
             continue
         try:
             if kind == "ctl":
-                service.on_ctl(item[1])
+                service.on_ctl(item[2])
             elif kind == "alive":
                 service.on_liveliness(item[1], item[2])
             elif kind == "timer":
