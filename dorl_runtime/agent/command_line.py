@@ -13,11 +13,7 @@ import sys
 import zenoh
 
 from dorl_runtime.agent import AGENT_HELP
-from dorl_runtime.agent.keys import check_name
-from dorl_runtime.agent.options import (
-    StartupError, add_agent_options, check_agent_mode, credentials_from_args, resolve_id, tls_from_args,
-)
-from dorl_runtime.agent.zconf import ZenohOptions
+from dorl_runtime.agent.options import StartupError, add_agent_options, check_agent_mode, client_options, resolve_id
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,12 +29,7 @@ def run(args: argparse.Namespace) -> int:
     agent = resolve_id(args.id, args.id_offset)
     data = brain = None
     try:
-        check_name("swarm name", args.swarm)
-        zopts = ZenohOptions(
-            mode="client", connect=tuple(args.connect), lease_ms=args.lease_ms,
-            credentials=credentials_from_args(args), tls=tls_from_args(args),
-            connect_timeout_ms=args.connect_timeout_ms,
-        )
+        zopts = client_options(args)
         if args.method is None:
             data = AgentData.from_dataset(args.dataset, agent, args.plans, args.target)
         else:

@@ -12,7 +12,7 @@ import os
 import re
 import socket
 
-from dorl_runtime.agent.zconf import DEFAULT_LEASE_MS, Credentials, TlsFiles
+from dorl_runtime.agent.zconf import DEFAULT_LEASE_MS, Credentials, TlsFiles, ZenohOptions
 
 
 class StartupError(Exception):
@@ -49,6 +49,21 @@ def tls_from_args(args: argparse.Namespace) -> TlsFiles | None:
             raise StartupError("--tls-cert/--tls-key need --tls-ca")
         return None
     return TlsFiles(args.tls_ca, args.tls_cert, args.tls_key)
+
+
+def client_options(args: argparse.Namespace) -> ZenohOptions:
+    """The Zenoh client session of a swarm process (a drone, the world, the learner) from its
+    --swarm, --connect, --lease-ms, --connect-timeout-ms and authentication options;
+    StartupError or ValueError naming what is wrong."""
+    # the key space: only a process that joins needs it, not `--help` (tests/test_cli.py)
+    from dorl_runtime.agent.keys import check_name
+
+    check_name("swarm name", args.swarm)
+    return ZenohOptions(
+        mode="client", connect=tuple(args.connect), lease_ms=args.lease_ms,
+        credentials=credentials_from_args(args), tls=tls_from_args(args),
+        connect_timeout_ms=args.connect_timeout_ms,
+    )
 
 
 # --- the agent ----------------------------------------------------------------------------------

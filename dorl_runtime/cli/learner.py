@@ -148,16 +148,9 @@ def _values(cfg):
 def _zenoh_options(args: argparse.Namespace):
     """The learner's Zenoh session options; UserError naming what is wrong."""
     # the Zenoh options: only a learner that runs needs them
-    from dorl_runtime.agent.keys import check_name
-    from dorl_runtime.agent.options import StartupError, credentials_from_args, tls_from_args
-    from dorl_runtime.agent.zconf import ZenohOptions
+    from dorl_runtime.agent.options import StartupError, client_options
 
     try:
-        check_name("swarm name", args.swarm)
-        return ZenohOptions(
-            mode="client", connect=tuple(args.connect), lease_ms=args.lease_ms,
-            credentials=credentials_from_args(args), tls=tls_from_args(args),
-            connect_timeout_ms=args.connect_timeout_ms,
-        )
+        return client_options(args)
     except (StartupError, ValueError) as err:
         raise UserError(str(err)) from None

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 from dorl_runtime.cli.epos_options import add_epos_options, epos_config_from_args
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.cli.swarm_checks import check_log_dir, read_fault_plan, stop_on_signals
+from dorl_runtime.cli.swarm_checks import check_log_dir, check_timing, read_fault_plan, stop_on_signals
 from dorl_runtime.cli.swarm_fly import add_fly_parser
 from dorl_runtime.cli.swarm_train import add_train_parser
 
@@ -96,12 +95,7 @@ def _check_numbers(args: argparse.Namespace) -> None:
     """The numeric options both actions share, refused as one line before anything starts."""
     if args.runs < 1:
         raise UserError(f"--runs {args.runs}: must be >= 1")
-    for name in ("ready_timeout", "run_timeout", "epos_timeout"):
-        value = getattr(args, name)
-        if not (math.isfinite(value) and value > 0):
-            raise UserError(f"--{name.replace('_', '-')} {value}: must be a positive number of seconds")
-    if args.lease_ms < 100:
-        raise UserError(f"--lease-ms {args.lease_ms}: must be >= 100 (a Zenoh lease in milliseconds)")
+    check_timing(args, ("ready_timeout", "run_timeout", "epos_timeout"))
     if args.plans is not None and args.plans < 1:
         raise UserError(f"--plans {args.plans}: must be >= 1")
     if not _SEED_MIN <= args.seed <= _SEED_MAX:

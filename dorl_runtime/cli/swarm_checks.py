@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 from pathlib import Path
 
 from dorl_runtime.cli.errors import UserError
+
+
+def check_timing(args, seconds: tuple[str, ...]) -> None:
+    """The given seconds options positive and finite, and --lease-ms a usable Zenoh lease."""
+    for name in seconds:
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value > 0):
+            raise UserError(f"--{name.replace('_', '-')} {value}: must be a positive number of seconds")
+    if args.lease_ms < 100:
+        raise UserError(f"--lease-ms {args.lease_ms}: must be >= 100 (a Zenoh lease in milliseconds)")
 
 
 def check_log_dir(log_dir: str | None) -> None:

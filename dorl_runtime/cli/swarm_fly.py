@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 from dorl_runtime.cli.config_options import add_config_options, config_from_args
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.cli.swarm_checks import check_log_dir, read_fault_plan, stop_on_signals
+from dorl_runtime.cli.swarm_checks import check_log_dir, check_timing, read_fault_plan, stop_on_signals
 
 FLY_METHODS = ("do-rl", "epos", "greedy")
 
@@ -118,12 +117,7 @@ def run_fly(args: argparse.Namespace) -> int:
         raise UserError(f"--seeds {args.seeds}: need at least 1 seed")
     if args.agents is not None and args.agents < 1:
         raise UserError(f"--agents {args.agents}: must be >= 1")
-    for name in ("epos_timeout", "ready_timeout", "episode_timeout"):
-        value = getattr(args, name)
-        if not (math.isfinite(value) and value > 0):
-            raise UserError(f"--{name.replace('_', '-')} {value}: must be a positive number of seconds")
-    if args.lease_ms < 100:
-        raise UserError(f"--lease-ms {args.lease_ms}: must be >= 100 (a Zenoh lease in milliseconds)")
+    check_timing(args, ("epos_timeout", "ready_timeout", "episode_timeout"))
     check_log_dir(args.log_dir)
     cfg = config_from_args(args, drones=args.agents, periods=args.periods, testbed=args.testbed)
     try:

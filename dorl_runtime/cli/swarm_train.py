@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import tempfile
 from pathlib import Path
 
 from dorl_runtime.cli.errors import UserError
-from dorl_runtime.cli.swarm_checks import check_log_dir, read_fault_plan, stop_on_signals
+from dorl_runtime.cli.swarm_checks import check_log_dir, check_timing, read_fault_plan, stop_on_signals
 
 
 def add_train_parser(ssub: argparse._SubParsersAction) -> None:
@@ -101,12 +100,7 @@ def run_train(args: argparse.Namespace) -> int:
 
     if args.agents is not None and args.agents < 1:
         raise UserError(f"--agents {args.agents}: must be >= 1")
-    for name in ("epos_timeout", "ready_timeout", "episode_timeout", "version_timeout"):
-        value = getattr(args, name)
-        if not (math.isfinite(value) and value > 0):
-            raise UserError(f"--{name.replace('_', '-')} {value}: must be a positive number of seconds")
-    if args.lease_ms < 100:
-        raise UserError(f"--lease-ms {args.lease_ms}: must be >= 100 (a Zenoh lease in milliseconds)")
+    check_timing(args, ("epos_timeout", "ready_timeout", "episode_timeout", "version_timeout"))
     check_log_dir(args.log_dir)
     args.drones, args.workers = args.agents, None  # what load_train_config reads besides ours
     cfg, learner = load_train_config(args)

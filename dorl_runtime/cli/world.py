@@ -75,9 +75,7 @@ def run(args: argparse.Namespace) -> int:
 def _options(args: argparse.Namespace):
     """WorldOptions from the command line; UserError naming what is wrong."""
     # the Zenoh options, the testbed loader and the service's options: only a run needs them
-    from dorl_runtime.agent.keys import check_name
-    from dorl_runtime.agent.options import StartupError, credentials_from_args, tls_from_args
-    from dorl_runtime.agent.zconf import ZenohOptions
+    from dorl_runtime.agent.options import StartupError, client_options
     from dorl_runtime.env.traffic.testbed import load_testbed
     from dorl_runtime.world.service import WorldOptions
 
@@ -87,12 +85,7 @@ def _options(args: argparse.Namespace):
         _check_state_path(Path(args.state))
     cfg = config_from_args(args, testbed=args.testbed, split=args.split)
     try:
-        check_name("swarm name", args.swarm)
-        zopts = ZenohOptions(
-            mode="client", connect=tuple(args.connect), lease_ms=args.lease_ms,
-            credentials=credentials_from_args(args), tls=tls_from_args(args),
-            connect_timeout_ms=args.connect_timeout_ms,
-        )
+        zopts = client_options(args)
         values = load_testbed(cfg.testbed).values
         return WorldOptions(args.swarm, zopts, cfg, values, period_timeout_s=args.period_timeout,
                             incarnation=args.incarnation, state=args.state)
