@@ -434,3 +434,53 @@ def test_eligible_drones_leave_for_good_and_a_return_does_not_put_them_back(data
     assert "3" in rt.membership and rt.run_members() == (0, 1, 2, 4)
     rt.eligible = None
     assert rt.run_members() == (0, 1, 2, 3, 4)
+
+
+# --- senders: their own keys, their current lifetime, bounded held bytes (issue 12) ------------
+
+
+def _epos_env(bus: Bus, sender: int, incarnation: int, run: int, body: bytes = b"") -> bytes:
+    return Envelope(bus.keys.swarm, Kind.EPOS, str(sender), incarnation, run, 0, "", 0, body).encode()
+
+
+def test_a_message_counts_only_on_its_senders_key_and_in_its_lifetime(dataset):
+    bus = _bus(dataset, n=3)
+    rt = bus.rts[0]
+    keys = bus.keys
+    # agent 2 speaking on agent 1's key
+    rt.on_payload("epos", keys.epos("0", "up", "1"), _epos_env(bus, 2, 1, 5))
+    assert rt.meter.rejected["sender-mismatch"] == 1
+    # agent 1 is now in its second lifetime: its first one's messages are replays
+    rt.on_liveliness(keys.alive("1", 2), False)
+    rt.on_payload("epos", keys.epos("0", "up", "1"), _epos_env(bus, 1, 1, 5))
+    assert rt.meter.rejected["stale-incarnation"] == 1
+    # a lifetime not yet seen in liveliness is held, then judged once its token comes
+    rt.on_payload("epos", keys.epos("0", "up", "1"), _epos_env(bus, 1, 3, 5))
+    assert rt.held_bytes == 0 and len(rt._held) == 1
+    rt.on_liveliness(keys.alive("1", 3), False)
+    assert len(rt._held) == 1 and rt._held[0].incarnation == 3  # run 5 is still ahead: held as a later run
+    rt.on_liveliness(keys.alive("1", 4), False)
+    assert rt._held == [] and rt.meter.rejected["stale-incarnation"] == 2
+
+
+def test_liveliness_of_an_id_outside_the_swarm_is_ignored(dataset):
+    bus = _bus(dataset, n=3)
+    rt = bus.rts[0]
+    rt.on_liveliness(bus.keys.alive("99", 1), False)
+    assert "99" not in rt.membership and rt.meter.rejected["unknown-agent"] == 1
+    assert rt.run_members() == (0, 1, 2)
+
+
+def test_held_messages_are_bounded_in_bytes_as_well_as_in_count(dataset):
+    from dorl_runtime.agent.runtime import MAX_HELD, MAX_HELD_BYTES
+
+    bus = _bus(dataset, n=3)
+    rt = bus.rts[0]
+    body = b"\x00" * (512 << 10)
+    n = 2 * MAX_HELD_BYTES // len(body)
+    assert n < MAX_HELD  # the count bound alone would keep them all
+    for i in range(n):
+        rt.on_payload("epos", bus.keys.epos("0", "up", "1"), _epos_env(bus, 1, 1, 100 + i, body))
+    assert rt.held_bytes <= MAX_HELD_BYTES
+    assert rt.meter.rejected["held-overflow"] == n - MAX_HELD_BYTES // len(body)
+    assert [e.run for e in rt._held][-1] == 100 + n - 1  # the oldest went first

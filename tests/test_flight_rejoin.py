@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from cli_helpers import dorl
+from dorl_runtime.agent.envelope import EnvelopeRejected
+from dorl_runtime.agent.world_protocol import EpisodeStart
 from dorl_runtime.config import apply_overrides, load_config
 from dorl_runtime.env.traffic.testbed import load_testbed
 from dorl_runtime.methods.evaluation import EvalRequest
@@ -64,3 +67,72 @@ def test_a_drone_thawed_mid_episode_stalls_nobody_and_flies_the_next_episode_as_
     assert second["accounts"] == list(range(DRONES)) and second["refused"] == {}
     # AND nothing of episode 0 persisted: episode 1 is the fault-free episode of seed 1, to the last bit
     assert second["metrics"] == seed_metrics("epos", second["seed"])
+
+
+# --- rejoining at a period: the drone's side, sans I/O ---------------------------------------------
+
+
+def _fly_period(truth, brains, flying):
+    """One period in process: the drones of `flying` select with EPOS over themselves, fly, and sum
+    what they sensed; the others stay at their station. The world's truth from World.execute."""
+    from dorl_runtime.env.world import Execution
+    from dorl_runtime.epos.fast import run_fast
+    from dorl_runtime.epos.problem import EposProblem
+
+    members = [brains[u] for u in sorted(flying)]
+    for b in members:
+        b.decide()
+    plans = tuple(b.candidates() for b in members)
+    res = run_fast(EposProblem(plans=plans, goal=members[0].goal()), members[0].epos_config())
+    flights = {b.id: b.flight(s) for b, s in zip(members, res.final)}
+    V = truth.values[truth.period].astype(np.float64).ravel()
+    totals = sum(b.observation_plan(V[flights[b.id].ones]).vector(0) for b in members)
+    empty = np.zeros(0, dtype=np.int64)
+    truth.execute(Execution(
+        tuple(flights[u].ones if u in flights else empty.astype(np.int32) for u in range(truth.U)),
+        np.array([flights[u].cost if u in flights else 0.0 for u in range(truth.U)]),
+        np.array([flights[u].dest if u in flights else int(truth.stations[u]) for u in range(truth.U)]),
+        tuple(flights[u].visits if u in flights else empty for u in range(truth.U))))
+    for b in members:
+        b.land(totals)
+
+
+def test_a_drone_rejoining_at_a_period_stands_where_the_world_has_it_and_knows_what_the_swarm_knows():
+    from dorl_runtime.agent.drone import DroneBrain, DroneError, SwarmKnowledge
+    from dorl_runtime.config import ScenarioConfig
+    from dorl_runtime.env.world import PREDICTION_LAGS, World
+
+    # GIVEN 4 epos drones; drone 2 flies period 0 and is gone for period 1 (its process died)
+    cfg = ScenarioConfig(drones=DRONES, periods=4, split="eval")
+    truth = World(cfg, load_testbed(cfg.testbed).values, generate_plans=False)
+    truth.reset(seed=3)
+    hist = np.maximum(truth.start - 1 - np.arange(PREDICTION_LAGS), 0)
+    start = EpisodeStart(0, 3, truth.start, cfg.periods, tuple(range(DRONES)),
+                         truth.values[hist].astype(np.float64), truth.coef)
+    brains = [DroneBrain(cfg, u, "epos") for u in range(DRONES)]
+    for b in brains:
+        b.reset(start)
+    _fly_period(truth, brains, {0, 1, 2, 3})
+    station = brains[2].station  # what the drone itself recorded when it landed period 0
+    _fly_period(truth, brains, {0, 1, 3})
+    # WHEN its new incarnation rejoins at period 2 from what a member holds, sent over the wire
+    body = brains[3].knowledge().to_body()
+    back = DroneBrain(cfg, 2, "epos")
+    back.rejoin(start, SwarmKnowledge.from_body(body, (PREDICTION_LAGS, back.N, back.S)), station)
+    brains[2] = back
+    # THEN it sees what the in-process world says drone 2 sees, and holds the swarm's target
+    assert back.t == 2 and back.period == truth.period
+    assert np.array_equal(back.observation(), truth.observations()[2])
+    assert np.array_equal(back.goal(), brains[0].goal()) and back.epos_config() == brains[0].epos_config()
+    # AND once it has flown period 2 with the others, it holds what they hold, to the bit
+    _fly_period(truth, brains, {0, 1, 2, 3})
+    mine, theirs = back.knowledge(), brains[1].knowledge()
+    for name in ("history", "current", "target", "last_aggregate"):
+        assert np.array_equal(getattr(mine, name), getattr(theirs, name)), name
+    assert np.array_equal(back.observation(), truth.observations()[2])
+    # AND knowledge of another episode, of the last period or another map is refused
+    with pytest.raises(DroneError, match="to rejoin episode 0"):
+        DroneBrain(cfg, 2, "epos").rejoin(start, SwarmKnowledge(0, 4, mine.history, mine.current, mine.target,
+                                                                mine.last_aggregate), station)
+    with pytest.raises(EnvelopeRejected, match="shape"):
+        SwarmKnowledge.from_body(body, (PREDICTION_LAGS, back.N + 1, back.S))

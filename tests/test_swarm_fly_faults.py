@@ -21,11 +21,11 @@ pytestmark = pytest.mark.timeout(400)
 DRONES, PERIODS = 4, 3
 
 
-def fly(tmp_path, plan: str, method: str = "epos", seeds: int = 2) -> dict:
+def fly(tmp_path, plan: str, method: str = "epos", seeds: int = 2, periods: int = PERIODS, *extra: str) -> dict:
     path = tmp_path / "plan.toml"
     path.write_text(plan)
-    proc = dorl("swarm", "fly", "--agents", str(DRONES), "--method", method, "--periods", str(PERIODS),
-                "--seeds", str(seeds), "--faults", str(path), "--json", timeout=380)
+    proc = dorl("swarm", "fly", "--agents", str(DRONES), "--method", method, "--periods", str(periods),
+                "--seeds", str(seeds), "--faults", str(path), "--json", *extra, timeout=380)
     return json.loads(proc.stdout)
 
 
@@ -35,8 +35,9 @@ def evaluate(method: str, seeds: int) -> dict:
     return json.loads(proc.stdout)
 
 
-def test_a_drone_killed_mid_episode_the_survivors_fly_on_and_it_is_back_for_the_next(tmp_path):
-    # GIVEN drone 2 killed as period 1 of episode 0 begins, restarted as soon as it may be
+def test_a_greedy_drone_killed_mid_episode_the_survivors_fly_on_and_it_is_back_for_the_next(tmp_path):
+    # GIVEN greedy drone 2 killed as period 1 of episode 0 begins, restarted as soon as it may be
+    # (greedy drones take nobody back mid-episode: they have no selection run to order it by)
     report = fly(tmp_path, """
         [[fault]]
         action = "kill"
@@ -44,16 +45,17 @@ def test_a_drone_killed_mid_episode_the_survivors_fly_on_and_it_is_back_for_the_
         at_period = 1
         agents = [2]
         duration_s = 0.0
-    """)
+    """, "greedy")
     [kill] = report["faults"]
     assert kill["applied"] and kill["targets"] == [2]
     assert (kill["landed_episode"], kill["landed_period"]) == (0, 1) and 0 < kill["landed_s"]
     # THEN episode 0 completes with the three survivors: each period closes as soon as they have
-    # flown (no timeout), drone 2 is missing from period 1 on, and the report says why
+    # flown (no timeout), drone 2 is missing from the last periods (greedy drones fly at once: it
+    # may have flown period 1 before the kill landed), and the report says why
     first, second = report["episodes"]
     why = "killed by fault #1 (episode 0, period 1)"
-    assert first["closed_by"] == ["all-flew", "survivors-flew", "survivors-flew"]
-    assert {t: list(m) for t, m in first["missing"].items()} == {"1": ["2"], "2": ["2"]}
+    assert first["closed_by"][0] == "all-flew" and first["closed_by"][2] == "survivors-flew"
+    assert {t: list(m) for t, m in first["missing"].items()} in ({"1": ["2"], "2": ["2"]}, {"2": ["2"]})
     assert all(m["2"].startswith(why) for m in first["missing"].values())
     assert first["accounts"] == [0, 1, 3] and first["unreported"]["2"].startswith(why)
     assert report["timeouts"] == {}, "the tree was repaired: no selection or observation run timed out"
@@ -63,6 +65,40 @@ def test_a_drone_killed_mid_episode_the_survivors_fly_on_and_it_is_back_for_the_
     assert second["accounts"] == list(range(DRONES))
     assert report["metrics"]["overall"]["mean"] == pytest.approx(
         (first["metrics"]["overall"] + second["metrics"]["overall"]) / 2)
+
+
+def test_a_drone_killed_mid_episode_is_restarted_and_taken_back_at_a_period(tmp_path):
+    # GIVEN drone 2 killed as period 1 of episode 0 begins and restarted at once, and the world
+    # frozen for 8 s from period 2 (inside a 10 s lease: nobody sees it gone, the period just
+    # waits), so that the new process is up well before the episode ends
+    report = fly(tmp_path, """
+        [[fault]]
+        action = "kill"
+        episode = 0
+        at_period = 1
+        agents = [2]
+        duration_s = 0.0
+
+        [[fault]]
+        action = "freeze"
+        episode = 0
+        at_period = 2
+        agents = ["world"]
+        duration_s = 8.0
+    """, "epos", 2, 6, "--lease-ms", "10000")
+    kill, freeze = report["faults"]
+    assert kill["applied"] and freeze["applied"] and "takes it back at a period" in kill["note"]
+    first, second = report["episodes"]
+    # THEN the survivors took it back at a period of the same episode: the world has it missing
+    # from period 1 up to that period and flying from it on, and its account came in
+    [(drone, back)] = first["rejoined"].items()
+    assert drone == "2" and 2 <= back <= 5, first
+    assert sorted(first["missing"]) == [str(t) for t in range(1, back)]
+    assert all(list(m) == ["2"] for m in first["missing"].values())
+    assert first["accounts"] == list(range(DRONES))
+    assert set(report["timeouts"]) <= {"world-silent"}, report["timeouts"]
+    # AND the next episode flies all four from its start
+    assert second["missing"] == {} and second["accounts"] == list(range(DRONES)) and second["rejoined"] == {}
 
 
 def test_the_world_restarted_mid_episode_resumes_and_the_metrics_are_the_fault_free_ones(tmp_path):

@@ -122,7 +122,7 @@ def test_only_aggregates_travel(swarm, dataset):
 
     opts = ZenohOptions(mode="client", connect=(f"unixsock-stream/{sw.socket_path}",), credentials=sw.creds)
     with open_session(opts) as s:
-        sub = s.declare_subscriber("dorl/**", on_sample)
+        sub = s.declare_subscriber(f"{sw.keys.prefix}/**", on_sample)
         try:
             report = loop.run_until_complete(sw.run())
         finally:
@@ -180,12 +180,13 @@ def _hostile_payloads(sw, rng: random.Random, n: int):
     ]
     keys = []
     for a in range(AGENTS):
-        keys += [sw.keys.epos(str(a), p) for p in ("up", "down", "view", "junk")]
-        keys.append(sw.keys.share(str(a)))
+        # what agent 3's user may write (the router refuses the rest): a peer holding its password
+        keys += [sw.keys.epos(str(a), p, "3") for p in ("up", "down", "view", "junk")]
+    keys.append(sw.keys.share("3"))
     keys.append(sw.keys.ctl)
     for _ in range(n):
         yield rng.choice(keys), rng.choice(makers)()
-    for key in (sw.keys.epos("0", "up"), sw.keys.ctl):
+    for key in (sw.keys.epos("0", "up", "3"), sw.keys.ctl):
         yield key, b"\x00" * (2 << 20)  # oversized
 
 
@@ -194,7 +195,8 @@ def test_hostile_payloads_change_nothing(swarm, dataset):
     # GIVEN a flood of hostile payloads on every key the agents listen to, during a run
     rng = random.Random(7)
     payloads = list(_hostile_payloads(sw, rng, 4000))
-    opts = ZenohOptions(mode="client", connect=(f"unixsock-stream/{sw.socket_path}",), credentials=sw.creds)
+    opts = ZenohOptions(mode="client", connect=(f"unixsock-stream/{sw.socket_path}",),
+                        credentials=sw.processes.credentials_for("agent-3"))
     with open_session(opts) as s:
         # malformed liveliness tokens under the swarm's prefix: not agents, never members
         bad_tokens = [s.liveliness().declare_token(f"{sw.keys.prefix}/alive/{k}") for k in ("zz/1", "4/x", "-/-")]

@@ -295,9 +295,14 @@ class Client:
     def command(self, cmd: WorldCommand) -> None:
         self.session.put(KEYS.world_ctl, ctl(cmd))
 
-    def sense(self, payload: bytes) -> bytes:
+    def sense(self, payload: bytes, as_drone: str | None = None) -> bytes:
+        """The world's answer to a flight, asked on the key of its sender (or of `as_drone`)."""
+        try:
+            drone = as_drone or open_envelope(payload, KEYS.swarm).sender
+        except EnvelopeRejected:  # garbage: asked on some drone's key
+            drone = "0"
         began = time.monotonic()
-        replies = list(self.session.get(KEYS.world_sense, payload=payload, timeout=10))
+        replies = list(self.session.get(KEYS.world_sense(drone), payload=payload, timeout=10))
         assert len(replies) == 1 and replies[0].ok is not None, replies
         # the get ends when the world finalizes the query, not at its 10 s timeout
         assert time.monotonic() - began < 8, "the world replied but left the query open"

@@ -161,3 +161,43 @@ def test_open_router_listens_where_allowed(args, listen):
                        env=_no_credentials_env(), stdout=subprocess.PIPE)
         line = r.proc.stdout.readline().decode()  # the ready line (bounded by the module timeout)
         assert line.startswith("dorl-router ready") and line.strip().endswith(f"listen={listen.format(port=port)}"), line
+
+
+def test_credentials_for_a_swarm_by_hand_make_a_router_that_enforces_roles(tmp_path):
+    # GIVEN every role's password written by `dorl swarm credentials`, and a router enforcing them
+    out = tmp_path / "creds"
+    dorl("swarm", "credentials", "--swarm", "hand", "--agents", "3", "--out", str(out))
+    assert oct((out / "agent-1.password").stat().st_mode & 0o777) == "0o600"
+
+    def creds(user: str) -> Credentials:
+        return Credentials(user, (out / f"{user}.password").read_text().strip())
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with Children() as kids:
+        r = kids.spawn("router", dorl_command("router", "--listen", endpoint, "--auth-file", str(out / "users.txt"),
+                                              "--roles", "hand"), env=_no_credentials_env(), stdout=subprocess.PIPE)
+        assert r.proc.stdout.readline().startswith(b"dorl-router ready")
+        with open_session(_client(endpoint, creds("operator"))) as op, \
+                open_session(_client(endpoint, creds("agent-1"))) as agent:
+            got: list[str] = []
+            arrived = threading.Event()
+
+            def on_sample(sample):
+                got.append(str(sample.key_expr))
+                if str(sample.key_expr).endswith("/report/1"):
+                    arrived.set()
+
+            sub = op.declare_subscriber("dorl/hand/**", on_sample)
+            try:
+                # WHEN agent 1 puts on the orchestrator's ctl, on agent 0's report and on its own
+                agent.put("dorl/hand/ctl", b"stop")
+                agent.put("dorl/hand/report/0", b"forged")
+                agent.put("dorl/hand/report/1", b"mine")  # one session, one link: it comes after the others
+                assert arrived.wait(10)
+            finally:
+                sub.undeclare()
+        # THEN only its own key reached the operator; a wrong agent password is refused outright
+        assert got == ["dorl/hand/report/1"]
+        with pytest.raises(Exception):
+            open_session(_client(endpoint, Credentials("agent-1", "not-its-password"))).close()

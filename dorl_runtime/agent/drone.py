@@ -19,6 +19,11 @@ Every number comes from the same functions, in the same order, as in the in-proc
 and every random draw from the drone's own streams (`env/streams.py`), so a swarm of these
 drones flies exactly the episodes of `dorl evaluate` (tests/test_drone.py checks it against
 `run_episode`). Nothing here reads a clock or touches the network.
+
+A drone that comes back mid-episode starts from a period, not from the episode's start:
+`rejoin(start, knowledge, station)` takes the swarm's shared state (`SwarmKnowledge`, which
+any member exports with `knowledge()`; aggregates only) and the station it landed at last, and
+stands where the world has a drone that did not take off (battery full, nothing of its own sensed).
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from dorl_runtime.agent.body_fields import array_field, int_field, pack_body, unpack_body
+from dorl_runtime.agent.envelope import EnvelopeRejected
 from dorl_runtime.agent.world_protocol import EpisodeStart, Flight
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.policy.numpy_policy import NumpyPolicy, sample_actions, softmax
@@ -56,6 +63,52 @@ class Decision:
     obs: np.ndarray  # (D,) float32
     action: int | None  # None: greedy has no direction
     probs: np.ndarray | None  # the policy's probabilities (do-rl)
+
+
+KNOWLEDGE_VERSION = 1  # of SwarmKnowledge's body: a joiner refuses another
+
+
+@dataclass(frozen=True, eq=False)
+class SwarmKnowledge:
+    """What every member holds identically once period t − 1 has landed: V̂'s history and its
+    current value, the target r, and the swarm's last sensed counts per cell. All of it comes from
+    the episode's public prior and the observation rounds' sums (aggregates only: no drone's
+    battery, station, position or plan), so any member can hand it to a drone that rejoins at t."""
+
+    episode: int
+    t: int  # the period the holder is about to fly
+    history: np.ndarray  # (K, N, S) float64, newest first
+    current: np.ndarray  # (N, S) float64: V̂ for period t
+    target: np.ndarray  # (N, S) int8
+    last_aggregate: np.ndarray  # (N,) float64
+
+    def to_body(self) -> bytes:
+        K, N, S = self.history.shape
+        return pack_body({
+            "v": KNOWLEDGE_VERSION, "episode": self.episode, "t": self.t, "shape": [K, N, S],
+            "history": np.ascontiguousarray(self.history, dtype="<f8").tobytes(),
+            "current": np.ascontiguousarray(self.current, dtype="<f8").tobytes(),
+            "target": np.ascontiguousarray(self.target, dtype="i1").tobytes(),
+            "last_aggregate": np.ascontiguousarray(self.last_aggregate, dtype="<f8").tobytes(),
+        })
+
+    @classmethod
+    def from_body(cls, body: bytes, shape: tuple[int, int, int]) -> SwarmKnowledge:
+        """`shape`: (K, N, S) of the receiver's own scenario; anything else is refused."""
+        w = "knowledge"
+        obj = unpack_body(body, w)
+        if obj.get("v") != KNOWLEDGE_VERSION:
+            raise EnvelopeRejected("schema-version", f"{w}.v={obj.get('v')!r:.20} != {KNOWLEDGE_VERSION}")
+        if obj.get("shape") != list(shape):
+            raise EnvelopeRejected("bad-body", f"{w}.shape={obj.get('shape')!r:.40}, expected {list(shape)}")
+        K, N, S = shape
+        target = array_field(obj, "target", w, "i1", N * S)
+        if not np.isin(target, (0, 1)).all():
+            raise EnvelopeRejected("bad-body", f"{w}.target: values other than 0 and 1")
+        return cls(int_field(obj, "episode", w), int_field(obj, "t", w),
+                   array_field(obj, "history", w, "<f8", K * N * S).reshape(K, N, S),
+                   array_field(obj, "current", w, "<f8", N * S).reshape(N, S),
+                   target.reshape(N, S), array_field(obj, "last_aggregate", w, "<f8", N))
 
 
 class DroneBrain:
@@ -119,6 +172,36 @@ class DroneBrain:
         self.predictor = Predictor(start.coef, start.history)
         self.state = self.policy.initial_state(1) if self.policy is not None else None
         self._book = self._decision = self._flight = None
+
+    def knowledge(self) -> SwarmKnowledge:
+        """The swarm's shared state as this member holds it between two periods (copies)."""
+        start = self._started()
+        if self._decision is not None:
+            raise DroneError("knowledge() mid-period: it is the state between two periods")
+        p = self.predictor
+        return SwarmKnowledge(start.episode, self.t, p.history.copy(), p.current.copy(), self.target.copy(),
+                              self.last_aggregate.copy())
+
+    def rejoin(self, start: EpisodeStart, known: SwarmKnowledge, station: int) -> None:
+        """Fly `start`'s episode from period `known.t` on, with the swarm's shared state and the
+        drone's own station (where it landed last: its own record, no message carries it).
+
+        It flew none of the periods just before (it was away), so it stands as the world has it:
+        battery full (a drone that does not take off spends nothing) and no cell of its own sensed
+        last period. The policy's hidden state starts afresh: what it carried died with the
+        process."""
+        self.reset(start)
+        if known.episode != start.episode or not 0 < known.t < start.periods:
+            raise DroneError(f"knowledge of episode {known.episode} period {known.t} to rejoin episode "
+                             f"{start.episode} of {start.periods} periods")
+        if not 0 <= station < self.M:
+            raise DroneError(f"station {station} outside [0, {self.M})")
+        self.t = known.t
+        self.station = int(station)
+        self.target = np.array(known.target, dtype=np.int8)
+        self.last_aggregate = np.array(known.last_aggregate, dtype=np.float64)
+        self.predictor.history = np.array(known.history, dtype=np.float64)
+        self.predictor.current = np.array(known.current, dtype=np.float64)
 
     @property
     def seed(self) -> int:
@@ -203,18 +286,29 @@ class DroneBrain:
                               np.asarray(ones, dtype=np.int32), np.asarray(visits, dtype=np.int64))
         return self._flight
 
-    def observation_plan(self, values: np.ndarray) -> PlanSet:
-        """What this drone sensed as one plan of 2·N·S values: 1 per cell-minute it sensed, then the
-        value it read there. Summed over the tree, it gives counts and value sums per
-        cell-minute — and no drone's own readings leave it."""
+    def observation_plan(self, values: np.ndarray, joiners=()) -> PlanSet:
+        """What this drone sensed as one plan of 2·N·S + U values: 1 per cell-minute it sensed, then
+        the value it read there, then a vote (1) for each drone it sees back and ready to join.
+        Summed over the tree, it gives counts and value sums per cell-minute, and how many members
+        saw each drone back — and no drone's own readings leave it."""
         f = self._flown()
         values = np.asarray(values, dtype=np.float64)
         if values.shape != f.ones.shape:
             raise DroneError(f"{values.size} readings for {f.ones.size} cell-minutes")
-        vec = np.zeros((1, 2 * self.N * self.S))
+        NS = self.N * self.S
+        vec = np.zeros((1, 2 * NS + self.U))
         vec[0, f.ones] = 1.0
-        vec[0, self.N * self.S + f.ones] = values
+        vec[0, NS + f.ones] = values
+        for j in joiners:
+            vec[0, 2 * NS + int(j)] = 1.0
         return PlanSet.from_dense_auto(vec, [0.0])
+
+    def admitted(self, totals: np.ndarray, members) -> set[int]:
+        """The drones every one of the round's `members` voted for: the swarm takes them back from
+        the next period. Every member computes it from the same sums, so all agree."""
+        votes = np.asarray(totals, dtype=np.float64)[2 * self.N * self.S:]
+        members = set(members)
+        return {j for j in range(min(self.U, votes.size)) if j not in members and votes[j] == len(members)}
 
     def observation_config(self, timeout: float | None = None) -> EposConfig:
         """The observation round: one iteration of one plan each; the costs are never used."""
@@ -222,7 +316,7 @@ class DroneBrain:
                           seed=0, timeout=timeout)
 
     def observation_goal(self) -> np.ndarray:
-        return np.zeros(2 * self.N * self.S)
+        return np.zeros(2 * self.N * self.S + self.U)
 
     def land(self, totals: np.ndarray) -> float:
         """The swarm's sums of the observation round in, the drone's reward out; V̂, the target and
@@ -230,8 +324,9 @@ class DroneBrain:
         f = self._flown()
         totals = np.asarray(totals, dtype=np.float64)
         NS = self.N * self.S
-        if totals.shape != (2 * NS,):
-            raise DroneError(f"observation totals of {totals.shape} values, expected {2 * NS}")
+        if totals.shape not in ((2 * NS,), (2 * NS + self.U,)):
+            raise DroneError(f"observation totals of {totals.shape} values, expected {2 * NS + self.U}")
+        totals = totals[:2 * NS]  # the join votes are the flight loop's (admitted)
         counts = totals[:NS]
         agg = np.rint(counts).astype(np.int64).reshape(self.N, self.S)
         sensed = np.divide(totals[NS:], counts, out=np.zeros(NS), where=counts > 0).reshape(self.N, self.S)

@@ -31,6 +31,7 @@ class Kind(IntEnum):
     VIEW = 5  # view agreement after a failure (sync to the new root, resume from it)
     WORLD = 6  # between a drone and the world service: episode starts, flights, readings
     LEARN = 7  # between drones and the learner service: transitions, weights (agent/learning_protocol.py)
+    WELCOME = 8  # a member to a drone the swarm takes back mid-episode (agent/flight.py)
 
 
 class EnvelopeRejected(Exception):

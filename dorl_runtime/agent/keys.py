@@ -1,13 +1,13 @@
 """The swarm's key layout under `dorl/<swarm>/`.
 
     dorl/<swarm>/alive/<id>/<incarnation>   liveliness token of one agent process
-    dorl/<swarm>/epos/<to>/<phase>          EPOS messages addressed to agent <to> (up / down)
+    dorl/<swarm>/epos/<to>/<phase>/<from>   EPOS messages from agent <from> to agent <to> (up / down / view)
     dorl/<swarm>/share/<from>               all-to-all comparison mode: a plan shared with all
     dorl/<swarm>/ctl                        orchestrator → agents: start a run, stop
     dorl/<swarm>/report/<id>                agents → orchestrator: views, iterations, results
     dorl/<swarm>/world/ctl                  orchestrator → world: start an episode, stop
     dorl/<swarm>/world/episode              world → drones: an episode starts (public prior)
-    dorl/<swarm>/world/sense                the world's queryable: a drone's flight in, its readings back
+    dorl/<swarm>/world/sense/<drone>        the world's queryable: a drone's flight in, its readings back
     dorl/<swarm>/world/report               world → orchestrator: ground-truth periods and episodes
     dorl/<swarm>/world/alive/<incarnation>  liveliness token of the world service
     dorl/<swarm>/learn/transition/<drone>   drone → learner: one period's transition (no drone listens)
@@ -18,6 +18,10 @@
 
 Point-to-point messages are puts on the receiver's own key, so the router forwards each one to
 exactly one subscriber: a tree iteration costs 2·(U − 1) deliveries, not a broadcast.
+
+Every key a process puts or queries on names that process last (`<from>`, `<drone>`, `<id>`, or
+a key only one role writes), so the router's access control (agent/roles.py) can let each
+process speak only as itself, and a receiver checks that the envelope's sender is the key's.
 """
 
 from __future__ import annotations
@@ -55,11 +59,11 @@ class Keys:
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/*/*"
 
-    def epos(self, to: str, phase: str) -> str:
-        return f"{self.prefix}/epos/{to}/{phase}"
+    def epos(self, to: str, phase: str, sender: str) -> str:
+        return f"{self.prefix}/epos/{to}/{phase}/{sender}"
 
     def epos_inbox(self, agent: str) -> str:
-        return f"{self.prefix}/epos/{agent}/*"
+        return f"{self.prefix}/epos/{agent}/*/*"
 
     def share(self, agent: str) -> str:
         return f"{self.prefix}/share/{agent}"
@@ -89,9 +93,12 @@ class Keys:
     def world_episode(self) -> str:
         return f"{self.prefix}/world/episode"
 
+    def world_sense(self, drone: str) -> str:
+        return f"{self.prefix}/world/sense/{drone}"
+
     @property
-    def world_sense(self) -> str:
-        return f"{self.prefix}/world/sense"
+    def world_sense_all(self) -> str:
+        return f"{self.prefix}/world/sense/*"
 
     @property
     def world_report(self) -> str:
@@ -143,6 +150,11 @@ class Keys:
         return agent, int(inc)
 
     def phase_of(self, key: str) -> str:
-        """The last chunk of an epos key (up/down), or 'other' for metering."""
-        tail = key.rsplit("/", 1)[-1]
-        return tail if tail in PHASES else "other"
+        """The phase chunk of an epos key (up/down), or 'other' for metering."""
+        parts = key.split("/")
+        return parts[-2] if len(parts) == 6 and parts[-2] in PHASES else "other"
+
+    @staticmethod
+    def last_chunk(key: str) -> str:
+        """Who a key names as its writer (agent/roles.py): its last chunk."""
+        return key.rsplit("/", 1)[-1]

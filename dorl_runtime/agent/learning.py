@@ -25,6 +25,7 @@ again (a fetch and a put crossing) is ignored.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -51,6 +52,7 @@ class DroneLearning:
         self._pending: Weights | None = None  # a newer one, for the next episode
         self._log: EpisodeLog | None = None
         self._carry = [0, 0]  # weights received between episodes: counted in the next one
+        self._weights_s = 0.0  # seconds opening, checking and installing weights, for the next episode's timing
 
     @property
     def version(self) -> int:
@@ -65,6 +67,13 @@ class DroneLearning:
     def on_weights_payload(self, payload: bytes) -> bool:
         """A put on learn/weights or the reply to a get on learn/latest; whether it was newer
         than what the drone holds (and so kept). Refusals are counted, never raised."""
+        t0 = time.perf_counter()
+        try:
+            return self._on_weights(payload)
+        finally:
+            self._weights_s += time.perf_counter() - t0
+
+    def _on_weights(self, payload: bytes) -> bool:
         self._count_weights(len(payload))
         try:
             env = open_envelope(payload, self.rt.keys.swarm, MAX_WEIGHTS_PAYLOAD)
@@ -108,7 +117,9 @@ class DroneLearning:
         if not self.brain.done:  # the last episode was cut short (a flight error): it is over now
             self.brain.abandon()
         if self._pending is not None:
+            t0 = time.perf_counter()
             self._install()
+            self._weights_s += time.perf_counter() - t0
         if self.held is None:
             raise LearningError(f"episode {start.episode}: no weights from the learner yet")
         self._log = log
@@ -116,6 +127,7 @@ class DroneLearning:
         row[0] += self._carry[0]
         row[1] += self._carry[1]
         self._carry = [0, 0]
+        log.timing["weights"], self._weights_s = self._weights_s, 0.0
 
     def on_period(self, decision: Decision, reward: float, last: bool) -> None:
         """The period just landed: its transition, to the learner."""

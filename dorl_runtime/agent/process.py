@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from dorl_runtime.agent.bridges import liveliness_bridge, sample_bridge
+from dorl_runtime.agent.bridges import ByteBudget, liveliness_bridge, sample_bridge
 from dorl_runtime.agent.flight import FlightLoop, FlightTimeouts
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.learning import DroneLearning, LearningError
@@ -112,6 +112,7 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: Dr
     incarnation = opts.incarnation or time.time_ns() // 1000
     loop = asyncio.get_running_loop()
     queue: asyncio.Queue = asyncio.Queue()
+    budget = ByteBudget()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, queue.put_nowait, _STOP)
 
@@ -127,18 +128,18 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: Dr
         if opts.learn:
             learning = DroneLearning(brain, rt, driver.put)
         if brain is not None:
-            flight = FlightLoop(brain, rt, _sense_via(session, keys.world_sense, opts.flight.sense_s), opts.flight,
+            flight = FlightLoop(brain, rt, _sense_via(session, keys.world_sense(rt.name), opts.flight.sense_s), opts.flight,
                                 on_period=learning.on_period if learning else None,
                                 on_episode=learning.on_episode if learning else None)
         try:
             if learning is not None:  # weights first: a drone that others see alive can fly
-                declared.append(session.declare_subscriber(keys.learn_weights, sample_bridge(loop, queue, "weights")))
+                declared.append(session.declare_subscriber(keys.learn_weights, sample_bridge(loop, queue, "weights", budget)))
                 await _fetch_weights(session, keys.learn_latest, learning, opts.weights_timeout_s)
             if flight is not None:
-                declared.append(session.declare_subscriber(keys.world_episode, sample_bridge(loop, queue, "world")))
-            declared.append(session.declare_subscriber(keys.epos_inbox(rt.name), sample_bridge(loop, queue, "epos")))
-            declared.append(session.declare_subscriber(keys.ctl, sample_bridge(loop, queue, "ctl")))
-            declared.append(session.declare_subscriber(keys.share_all, sample_bridge(loop, queue, "share")))
+                declared.append(session.declare_subscriber(keys.world_episode, sample_bridge(loop, queue, "world", budget)))
+            declared.append(session.declare_subscriber(keys.epos_inbox(rt.name), sample_bridge(loop, queue, "epos", budget)))
+            declared.append(session.declare_subscriber(keys.ctl, sample_bridge(loop, queue, "ctl", budget)))
+            declared.append(session.declare_subscriber(keys.share_all, sample_bridge(loop, queue, "share", budget)))
             # The token last, after the inbox exists: whoever sees us alive can reach us.
             declared.append(session.liveliness().declare_token(keys.alive(rt.name, incarnation)))
             declared.append(session.liveliness().declare_subscriber(
@@ -149,7 +150,7 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: Dr
                 log.info("agent up", incarnation=incarnation, plans=len(data.plans), dim=data.plans.dim)
             flying = asyncio.create_task(_fly(flight, log)) if flight is not None else None
             try:
-                await _consume(rt, queue, log, flight, learning)
+                await _consume(rt, queue, log, flight, learning, budget)
             finally:
                 if flying is not None:
                     flying.cancel()
@@ -199,11 +200,15 @@ async def _fetch_weights(session, key: str, learning: DroneLearning, timeout_s: 
 
 
 async def _consume(rt: AgentRuntime, queue: asyncio.Queue, log, flight: FlightLoop | None = None,
-                   learning: DroneLearning | None = None) -> None:
+                   learning: DroneLearning | None = None, budget: ByteBudget | None = None) -> None:
     while not rt.stop_requested:
         item = await queue.get()
         if item is _STOP:
             return
+        if budget is not None and isinstance(item[-1], bytes):
+            budget.release(len(item[-1]))
+            if dropped := budget.take_dropped():  # counted where the agent's refusals are
+                rt.meter.rejected["inbox-full"] += dropped
         try:
             kind = item[0]
             if kind == "world" and flight is not None:

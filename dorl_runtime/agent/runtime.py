@@ -14,6 +14,12 @@ run, of an older epoch, or of the same epoch but another member set is dropped w
 reason; one of a newer epoch or a run not yet started is held (bounded) until this agent gets
 there. The core fences once more on its own fields.
 
+Senders. A message counts as agent k's only when the key it came on names k as its writer (the
+router lets only agent k's user write there, agent/roles.py) and its envelope's incarnation is
+the one k's liveliness token holds now: a message of an earlier lifetime of k is refused
+("stale-incarnation"), one of a later lifetime is held until its token is seen. Liveliness of an
+id that is not one of the swarm's is ignored ("unknown-agent"): a phantom cannot change a view.
+
 Agents that join during a run take part from the next run. A run's members are the agents alive
 when it starts, narrowed to `eligible` when that is set: a flying drone's flight loop sets it at
 each episode start to the drones alive then, and every departure removes one for the rest of the
@@ -54,6 +60,8 @@ from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.logs import get_logger
 
 MAX_HELD = 512  # messages held for a future run or view before the oldest is dropped
+# ... and their bytes: 512 envelopes of up to 1 MiB each would be half a gigabyte (issue 12)
+MAX_HELD_BYTES = 8 << 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,6 +123,7 @@ class AgentRuntime:
         self.runs = TreeRuns(self)
         self.agreement = ViewAgreement(self)
         self._held: list[Envelope] = []
+        self._held_bytes = 0
         self._timers: set = set()
         self.stop_requested = False
         # Called with (RunState, Finished) when a tree run ends here: a flying drone's flight loop
@@ -126,6 +135,8 @@ class AgentRuntime:
         # The drones a run may include (None: every agent alive); departures leave it for good.
         self.eligible: set[int] | None = None
         self.on_out_of_step: Callable[[str, int], None] | None = None
+        # A flying drone's flight loop takes the welcomes of the swarm (agent/flight.py).
+        self.on_welcome: Callable[[Envelope], None] | None = None
         self.log = get_logger("dorl.agent").bind(agent=self.id)
         self._reject_logged: dict[str, int] = {}
 
@@ -137,6 +148,9 @@ class AgentRuntime:
             self.reject("bad-liveliness-key", key)
             return
         agent, inc = int(parsed[0]), parsed[1]
+        if agent not in self.data.dataset_ids:
+            self.reject("unknown-agent", key)
+            return
         changed = (self.membership.delete if deleted else self.membership.put)(str(agent), inc)
         if not changed:
             return
@@ -146,13 +160,18 @@ class AgentRuntime:
         st = self.state
         if st is not None and not st.finished and deleted and agent in st.view.members:
             self.agreement.on_departure(st)
+        if not deleted and any(env.sender == str(agent) for env in self._held):
+            self.replay()  # that lifetime's held messages can be judged now
 
     def on_payload(self, channel: str, key: str, payload: bytes) -> None:
         """One sample from a subscriber; remote input never raises."""
         self.meter.received(key, len(payload))
+        env = None
         try:
             env = open_envelope(payload, self.keys.swarm)
             self._dispatch(channel, key, env)
+        except _NotYet:
+            self.hold(env)
         except EnvelopeRejected as rej:
             self.reject(rej.reason, rej.detail)
 
@@ -182,15 +201,22 @@ class AgentRuntime:
         if channel == "share":
             if env.kind is not Kind.SHARE:
                 raise EnvelopeRejected("bad-kind", f"{env.kind.name} on share")
+            self._check_sender(key, env)
             if self.a2a is None or env.run > self.a2a.st.run:
                 self.hold(env)
             else:
                 self.a2a.on_share(env)
             return
-        if channel != "epos" or env.kind not in (Kind.EPOS, Kind.VIEW):
+        if channel != "epos" or env.kind not in (Kind.EPOS, Kind.VIEW, Kind.WELCOME):
             raise EnvelopeRejected("bad-kind", f"{env.kind.name} on {channel}")
         if not env.sender.isdigit():
             raise EnvelopeRejected("bad-sender", env.sender[:20])
+        self._check_sender(key, env)
+        if env.kind is Kind.WELCOME:  # of no run: the flight loop's (a drone taken back mid-episode)
+            if self.on_welcome is None:
+                raise EnvelopeRejected("bad-kind", "WELCOME to an agent that does not fly")
+            self.on_welcome(env)
+            return
         st = self.state
         if st is None or env.run > st.run:
             self.hold(env)
@@ -228,24 +254,44 @@ class AgentRuntime:
             raise EnvelopeRejected("no-core", "run not started")
         self.runs.apply(st, st.core.handle(Deliver(msg, self.clock())))
 
+    def _check_sender(self, key: str, env: Envelope) -> None:
+        """The envelope speaks for the key's writer, in that writer's current lifetime."""
+        if env.sender != self.keys.last_chunk(key):
+            raise EnvelopeRejected("sender-mismatch", f"{env.sender[:20]} on {key[-40:]}")
+        known = self.membership.incarnation(env.sender)
+        if known is not None and env.incarnation < known:
+            raise EnvelopeRejected("stale-incarnation", f"{env.sender} incarnation {env.incarnation} < {known}")
+        if known is None or env.incarnation > known:
+            # a lifetime whose token this agent has not seen (yet): kept until it is, like a later run
+            raise _NotYet()
+
     def hold(self, env: Envelope) -> None:
-        """Keep a message for a run or view this agent has not reached yet."""
+        """Keep a message for a run, view or sender lifetime this agent has not reached yet; the
+        oldest go first beyond MAX_HELD messages or MAX_HELD_BYTES."""
         self._held.append(env)
+        self._held_bytes += len(env.body)
         if self.on_out_of_step is not None:
             self.on_out_of_step("held", env.run)
-        if len(self._held) > MAX_HELD:
+        while len(self._held) > MAX_HELD or self._held_bytes > MAX_HELD_BYTES:
             dropped = self._held.pop(0)
+            self._held_bytes -= len(dropped.body)
             self.reject("held-overflow", f"run {dropped.run} epoch {dropped.epoch}")
 
+    @property
+    def held_bytes(self) -> int:
+        return self._held_bytes
+
     def replay(self) -> None:
-        """Dispatch the held messages again (after a start or a new view)."""
-        held, self._held = self._held, []
+        """Dispatch the held messages again (after a start, a new view or a new incarnation)."""
+        held, self._held, self._held_bytes = self._held, [], 0
         for env in held:
             try:
                 if env.kind is Kind.SHARE:
                     self._dispatch("share", self.keys.share(env.sender), env)
                     continue
-                self._dispatch("epos", self.keys.epos(self.name, _phase_of_env(env)), env)
+                self._dispatch("epos", self.keys.epos(self.name, _phase_of_env(env), env.sender), env)
+            except _NotYet:
+                self.hold(env)
             except EnvelopeRejected as rej:
                 self.reject(rej.reason, rej.detail)
 
@@ -321,7 +367,7 @@ class AgentRuntime:
         """An enveloped message on agent `to`'s key for `phase`, metered as sent."""
         env = Envelope(self.keys.swarm, kind, self.name, self.incarnation, run, epoch, view, iteration, body)
         payload = env.encode()
-        key = self.keys.epos(str(to), phase)
+        key = self.keys.epos(str(to), phase, self.name)
         self.meter.sent(key, phase, iteration, len(payload))
         self._put(key, payload)
 
@@ -364,9 +410,15 @@ class AgentRuntime:
             self.log.warning("rejected", reason=reason, detail=detail[:120], count=n)
 
 
+class _NotYet(Exception):
+    """A message of a sender lifetime not yet seen in liveliness: held, not refused."""
+
+
 def _phase_of_env(env: Envelope) -> str:
     if env.kind is Kind.VIEW:
         return "view"
+    if env.kind is Kind.WELCOME:
+        return "welcome"
     try:
         return "up" if isinstance(wire.decode(env.body), Up) else "down"
     except wire.WireError:

@@ -16,6 +16,8 @@ little-endian bytes with their dtype fixed here, never pickled.
     Flight        drone → world (the payload of a get on world/sense)
         episode, t, origin, dest, cost (battery fraction), ones (int32 flat n·S+s), visits (int64)
     Readings      world → that drone (the reply): episode, t, values (float64, one per `ones`)
+    Rejoin        drone → world (on world/sense too): the swarm took it back from period t of episode
+    Whereabouts   world → that drone (the reply): episode, t, station, start (the EpisodeStart's body)
     WorldRefusal  world → that drone (the reply instead): episode, t, reason
     WorldCommand  orchestrator → world (put on world/ctl): {"cmd": "episode", "episode", "seed"} | {"cmd": "stop"}
 
@@ -129,6 +131,55 @@ class Readings:
         if "reason" in obj:
             raise EnvelopeRejected("world-refused", str(obj.get("reason"))[:120])
         return cls(int_field(obj, "episode", w), int_field(obj, "t", w), array_field(obj, "values", w, "<f8"))
+
+
+@dataclass(frozen=True)
+class Rejoin:
+    """A drone back mid-episode (a new lifetime, or after a cut) that the swarm took back from
+    period t asks the world what a real drone would know by itself: the episode it is in and
+    the station it stands at."""
+
+    episode: int
+    t: int
+
+    def to_body(self) -> bytes:
+        return pack_body({"rejoin": 1, "episode": self.episode, "t": self.t})
+
+    @classmethod
+    def from_body(cls, body: bytes) -> Rejoin:
+        w = "rejoin"
+        obj = _unpack(body, w)
+        return cls(int_field(obj, "episode", w), int_field(obj, "t", w, 0, 10_000))
+
+
+def sense_request(body: bytes) -> Flight | Rejoin:
+    """What a query on world/sense/<drone> asks: a flight, or a rejoin."""
+    obj = _unpack(body, "sense-request")
+    return Rejoin.from_body(body) if obj.get("rejoin") == 1 else Flight.from_body(body)
+
+
+@dataclass(frozen=True, eq=False)
+class Whereabouts:
+    episode: int
+    t: int
+    station: int
+    start: EpisodeStart
+
+    def to_body(self) -> bytes:
+        return pack_body({"episode": self.episode, "t": self.t, "station": self.station,
+                          "start": self.start.to_body()})
+
+    @classmethod
+    def from_body(cls, body: bytes) -> Whereabouts:
+        w = "whereabouts"
+        obj = _unpack(body, w)
+        if "reason" in obj:
+            raise EnvelopeRejected("world-refused", str(obj.get("reason"))[:120])
+        start = obj.get("start")
+        if not isinstance(start, bytes):
+            raise EnvelopeRejected("bad-body", f"{w}.start is not bytes")
+        return cls(int_field(obj, "episode", w), int_field(obj, "t", w), int_field(obj, "station", w),
+                   EpisodeStart.from_body(start))
 
 
 def refusal_body(episode: int, t: int, reason: str) -> bytes:

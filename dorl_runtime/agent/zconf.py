@@ -11,7 +11,9 @@ for a swarm are made once:
   frozen or cut-off agent disappears from liveliness in about a second;
 - user/password authentication (`transport/auth/usrpwd`) is on whenever credentials are given;
   a router with a dictionary file refuses every session that does not present an entry of it;
-- TLS is optional: give a CA (and, on a router, a certificate and key) and use `tls/` endpoints.
+- TLS is optional: give a CA (and, on a router, a certificate and key) and use `tls/` endpoints;
+- a router may enforce roles (`access_control`, built by agent/roles.py): per user and key
+  expression, who may put, declare, query or reply.
 
 The keys were checked against zenoh 1.x's DEFAULT_CONFIG (see tests/test_zenoh_config.py,
 which opens real sessions with them).
@@ -86,6 +88,7 @@ class ZenohOptions:
     dictionary_file: str | None = None
     tls: TlsFiles | None = None
     connect_timeout_ms: int = 5000  # a client keeps retrying its router this long at open
+    access_control: dict | None = None  # a router's role rules (agent/roles.py)
     extra: dict[str, object] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -136,6 +139,8 @@ def build_config(opts: ZenohOptions):
             _put(conf, "transport/link/tls/listen_certificate", opts.tls.certificate)
         if opts.tls.private_key:
             _put(conf, "transport/link/tls/listen_private_key", opts.tls.private_key)
+    if opts.access_control is not None:
+        _put(conf, "access_control", opts.access_control)
     if opts.mode == "client":
         # A client that cannot reach its router fails fast at open; it reconnects on its own
         # afterwards (after a freeze or a healed partition) and redeclares its tokens.

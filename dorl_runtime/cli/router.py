@@ -39,6 +39,17 @@ def _add_options(p: argparse.ArgumentParser) -> None:
         "--auth-file", metavar="FILE",
         help="Dictionary of accepted `user:password` lines; by default the --user/--password pair.",
     )
+    p.add_argument(
+        "--roles", metavar="SWARM",
+        help="Enforce swarm SWARM's roles (needs --auth-file): each user of the dictionary may put, "
+        "declare and query only what its role does (agent-<id>, world, learner, orchestrator, "
+        "router-<name>; any other user has the orchestrator's rights). See docs/swarm.md, Security.",
+    )
+    p.add_argument(
+        "--trust-interface", action="append", default=[], metavar="IFACE",
+        help="With --roles: links on this network interface get a router's rights (the link to "
+        "another site's router; repeatable).",
+    )
     add_zenoh_options(p)
 
 
@@ -76,8 +87,20 @@ def run(args: argparse.Namespace) -> int:
     if dictionary is None and creds is not None:
         tmp = tempfile.TemporaryDirectory(prefix="dorl-router-")
         dictionary = str(creds.write_dictionary(Path(tmp.name) / "users.txt"))
-    listen = args.listen or (["tcp/0.0.0.0:7447"] if creds is not None else ["tcp/127.0.0.1:7447"])
-    if creds is None and not args.allow_open:
+    acl = None
+    if args.roles is not None:
+        from dorl_runtime.agent.roles import access_control, dictionary_users  # only a role-enforcing router
+
+        if args.auth_file is None:
+            raise UserError("--roles needs --auth-file: the users whose roles the router enforces")
+        try:
+            acl = access_control(args.roles, dictionary_users(args.auth_file), args.trust_interface)
+        except (ValueError, OSError, UnicodeDecodeError) as err:
+            raise UserError(f"--roles: {err}") from None
+    if args.trust_interface and args.roles is None:
+        raise UserError("--trust-interface is for a router that enforces roles (--roles)")
+    listen = args.listen or (["tcp/0.0.0.0:7447"] if dictionary is not None else ["tcp/127.0.0.1:7447"])
+    if dictionary is None and not args.allow_open:
         exposed = [ep for ep in listen if not _loopback(ep)]
         if exposed:
             raise UserError(f"--listen {exposed[0]}: a router without credentials (--user/--password or "
@@ -87,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         opts = ZenohOptions(
             mode="router", listen=tuple(listen),
             connect=tuple(args.connect), lease_ms=args.lease_ms, credentials=creds,
-            dictionary_file=dictionary, tls=tls,
+            dictionary_file=dictionary, tls=tls, access_control=acl,
         )
     except ValueError as err:
         raise UserError(str(err)) from None
@@ -102,8 +125,9 @@ def run(args: argparse.Namespace) -> int:
                 tmp = None
             # One line on stdout says the router is up: orchestrators wait for it.
             print(f"dorl-router ready zid={session.zid()} listen={','.join(opts.listen)}", flush=True)
-            log.info("router up", zid=str(session.zid()), listen=opts.listen, auth=creds is not None)
-            if creds is None and args.allow_open:
+            log.info("router up", zid=str(session.zid()), listen=opts.listen, auth=dictionary is not None,
+                     roles=args.roles)
+            if dictionary is None and args.allow_open:
                 log.warning("open router: no credentials, anyone who reaches it can join", listen=opts.listen)
             stop.wait()
     except zenoh.ZError as err:  # port taken, bad endpoint, bad TLS files

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from dorl_runtime.cli.epos_options import add_epos_options, epos_config_from_args
 from dorl_runtime.cli.errors import UserError
+from dorl_runtime.cli.swarm_credentials import add_credentials_parser
 from dorl_runtime.cli.swarm_checks import check_log_dir, check_timing, read_fault_plan, stop_on_signals
 from dorl_runtime.cli.swarm_fly import add_fly_parser
 from dorl_runtime.cli.swarm_train import add_train_parser
@@ -69,6 +70,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     rn.set_defaults(func=run_remote)
     add_fly_parser(ssub)
     add_train_parser(ssub)
+    add_credentials_parser(ssub)
 
 
 def _agents_of(dataset: str, n: int | None) -> list[int]:

@@ -4,11 +4,18 @@
 closes, then hands out batches of closed episodes as the arrays `coordinator.replay` turns into
 a rollout. It knows no clock (`now` is passed in), no Zenoh and no torch.
 
-An episode closes when every drone's T periods are accounted for — received, or dropped as too
-stale — and, with `world_metrics`, the world's report of it is in; or when each drone still
-missing steps has sent a transition of a later episode (a drone flies its episodes in order: it
-moved on, so the missing steps are lost); or `close_after_s` after its last transition (a drone
-died). Steps still missing then are masked (`Rollout.mask`), zeros in every array, and counted.
+An episode closes when every drone's T periods are accounted for — received, dropped as too
+stale, or, by the world's report of the episode, not flown (a drone killed, frozen or held out
+of that period sends nothing for it) — and, with `world_metrics`, that report is in
+("complete"); or when each drone still missing steps has sent a transition of a later episode (a
+drone flies its episodes in order: it moved on, so the missing steps are lost: "moved-on"); or
+`world_grace_s` after the world's report and its last transition, with steps the world says were
+flown still missing (lost on a link, or a drone killed between its flight and its transition:
+"world-grace"); or `close_after_s` after its last transition ("timeout": a drone died and no
+world report came). Steps still missing then are masked (`Rollout.mask`), zeros in every array,
+and counted, in all and per drone (`masked_by_drone`); the steps the world said were not flown
+are counted apart too ("did-not-fly", of the masked ones), and each closed episode's reason
+(`closed_by`).
 
 Batches (`take_batch(n, now)`), `n` = the trainer's episodes per update:
   sync   the n lowest-numbered closed episodes, once no lower-numbered episode is still open —
@@ -70,9 +77,23 @@ class _Episode:
     accounted: np.ndarray  # (T, U) bool: held, or dropped as stale
     last_seen: float
     world: dict[str, Any] | None = None
+    absent: np.ndarray | None = None  # (T, U) bool: the world says the drone did not fly the period
+    closed_by: str = ""
+
+    def settled(self) -> np.ndarray:
+        """(T, U): steps that need nothing more — held, dropped as stale, or not flown."""
+        return self.accounted if self.absent is None else self.accounted | self.absent
 
     def missing_drones(self) -> np.ndarray:
-        return np.flatnonzero(~self.accounted.all(0))
+        return np.flatnonzero(~self.settled().all(0))
+
+    def note_world(self, info: dict[str, Any], absent: list[tuple[int, int]], now: float | None) -> None:
+        self.world = info
+        self.absent = np.zeros_like(self.accounted)
+        for t, d in absent:
+            self.absent[t, d] = True
+        if now is not None:  # the grace runs from the report as from a transition
+            self.last_seen = max(self.last_seen, now)
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,6 +110,8 @@ class Batch:
     infos: list[dict[str, Any]]  # per episode: {"episode": world metrics, "start"} when known
     masked: int  # steps masked in this batch
     versions: tuple[int, int]  # oldest and newest weights version the batch acted with
+    closed_by: tuple[str, ...] = ()  # per episode: why it closed (module docstring)
+    masked_by_drone: dict[int, int] = field(default_factory=dict)  # drone → its steps masked here
 
 
 @dataclass
@@ -99,9 +122,12 @@ class EpisodeAssembler:
     max_bytes: int = 64 << 20
     close_after_s: float = 30.0
     world_metrics: bool = False  # an episode also waits (bounded) for the world's report of it
+    world_grace_s: float = 5.0  # after the world's report: how long flown steps may still come in
     version: int = 0  # the newest weights version the learner published
     first_episode: int = 0  # the episodes below it were learned from already (a resumed run)
     counts: Counter = field(default_factory=Counter)
+    masked_by_drone: Counter = field(default_factory=Counter)  # drone → steps masked, over all batches
+    closed_by: Counter = field(default_factory=Counter)  # why episodes closed → how many
     _open: dict[int, _Episode] = field(default_factory=dict)
     _closed: dict[int, _Episode] = field(default_factory=dict)
     _latest: dict[int, int] = field(default_factory=dict)  # drone → the highest episode it sent
@@ -114,8 +140,9 @@ class EpisodeAssembler:
             raise ValueError(f"mode {self.mode!r}: choose one of {', '.join(MODES)}")
         if self.max_staleness < 0:
             raise ValueError(f"max_staleness={self.max_staleness}: must be >= 0")
-        if not self.close_after_s > 0:
-            raise ValueError(f"close_after_s={self.close_after_s}: must be above 0 seconds")
+        if not self.close_after_s > 0 or not self.world_grace_s > 0:
+            raise ValueError(f"close_after_s={self.close_after_s}, world_grace_s={self.world_grace_s}: "
+                             "both must be above 0 seconds")
         self._batched_below = self.first_episode
 
     # -- inputs ----------------------------------------------------------------------------------
@@ -173,23 +200,40 @@ class EpisodeAssembler:
         ep = _Episode(
             tr.episode, tr.seed, np.zeros((T, U, D), dtype=np.float32), np.zeros((T, U), dtype=np.int64),
             np.zeros((T, U)), np.zeros((T, U), dtype=np.int64), np.zeros((T, U), dtype=bool),
-            np.zeros((T, U), dtype=bool), now, self._world.pop(tr.episode, None),
+            np.zeros((T, U), dtype=bool), now,
         )
+        early = self._world.pop(tr.episode, None)
+        if early is not None:
+            ep.note_world(*early, now)
         self._open[tr.episode] = ep
         return ep
 
-    def on_world_episode(self, report: dict[str, Any]) -> None:
+    def on_world_episode(self, report: dict[str, Any], now: float | None = None) -> None:
         """The world's ground truth of an episode (`ev: episode` on world/report): the metrics and
-        start period the trainer logs for it, as `dorl train` logs its worlds'."""
+        start period the trainer logs for it, as `dorl train` logs its worlds', and who did not fly
+        which period (`missing`: {"t": [drone, ...]}), whose steps are then not waited for."""
         episode, metrics = report.get("episode"), report.get("metrics")
         if type(episode) is not int or not isinstance(metrics, dict) or self._was_batched(episode):
             return
         info = {"episode": metrics, "start": report.get("start")}
+        absent = self._absent(report.get("missing"))
         ep = self._open.get(episode) or self._closed.get(episode)
         if ep is not None:
-            ep.world = info
+            ep.note_world(info, absent, now)
         elif len(self._world) < 1024:  # reports of episodes no transition has reached yet
-            self._world[episode] = info
+            self._world[episode] = (info, absent)
+
+    def _absent(self, missing: Any) -> list[tuple[int, int]]:
+        """The (t, drone) steps of the world's `missing`, those in range (the world is trusted, but
+        its report crossed a network: nothing in it may index out of the arrays)."""
+        sh, out = self.shape, []
+        if not isinstance(missing, dict):
+            return out
+        for t, drones in missing.items():
+            if not (isinstance(t, str) and t.isdigit() and int(t) < sh.periods and isinstance(drones, list)):
+                continue
+            out.extend((int(t), d) for d in drones if type(d) is int and 0 <= d < sh.drones)
+        return sorted(set(out))
 
     # -- closing and batching --------------------------------------------------------------------
 
@@ -206,12 +250,23 @@ class EpisodeAssembler:
         """Close the open episodes that are due (module docstring); the episodes closed."""
         out = []
         for e, ep in sorted(self._open.items()):
-            moved_on = all(self._latest.get(int(d), -1) > e for d in ep.missing_drones())
-            complete = ep.accounted.all() and (ep.world is not None or not self.world_metrics)
-            if complete or (moved_on and not ep.accounted.all()) or now - ep.last_seen >= self.close_after_s:
-                out.append(e)
+            settled = ep.settled().all()
+            moved_on = not settled and all(self._latest.get(int(d), -1) > e for d in ep.missing_drones())
+            quiet = now - ep.last_seen
+            if settled and (ep.world is not None or not self.world_metrics):
+                ep.closed_by = "complete"
+            elif moved_on:
+                ep.closed_by = "moved-on"
+            elif ep.world is not None and quiet >= self.world_grace_s:
+                ep.closed_by = "world-grace"
+            elif quiet >= self.close_after_s:
+                ep.closed_by = "timeout"
+            else:
+                continue
+            out.append(e)
         for e in out:
             self._closed[e] = self._open.pop(e)
+            self.closed_by[self._closed[e].closed_by] += 1
         return out
 
     def take_batch(self, n: int, now: float) -> Batch | None:
@@ -255,6 +310,9 @@ class EpisodeAssembler:
         got = np.stack([ep.got for ep in eps], axis=1)  # (T, E, U)
         masked = int((~got).sum())
         self.counts["masked"] += masked
+        by_drone = {int(d): int(n) for d, n in enumerate((~got).sum(axis=(0, 1))) if n}
+        self.masked_by_drone.update(by_drone)
+        self.counts["did-not-fly"] += sum(int((ep.absent & ~ep.got).sum()) for ep in eps if ep.absent is not None)
         dones = np.zeros((T, E), dtype=bool)
         dones[-1] = True
         versions = np.concatenate([ep.versions[ep.got] for ep in eps])
@@ -265,4 +323,5 @@ class EpisodeAssembler:
             mask=None if masked == 0 else got.astype(np.float32),
             infos=[dict(ep.world) if ep.world is not None else {} for ep in eps], masked=masked,
             versions=(int(versions.min()), int(versions.max())),
+            closed_by=tuple(ep.closed_by for ep in eps), masked_by_drone=by_drone,
         )

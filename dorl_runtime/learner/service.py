@@ -36,7 +36,12 @@ Every report, and a report `{"ev": "received"}` on the tick when transitions cam
 last one, carries `received`: [[episode, transitions received], ...] for the newest
 `RECEIVED_WINDOW` episodes, cumulative, so a report lost in a partition is made good by the next.
 The orchestrator compares it with what the drones say they sent: the difference is what was lost
-on the way or with a killed learner's buffer (the learner cannot count what it never saw).
+on the way or with a killed learner's buffer (the learner cannot count what it never saw). Once
+the run is done it reports on every tick, so the orchestrator can settle that difference on a
+report made after the last transition could have come. After an update, if no transition comes
+in for `REPUBLISH_TICKS` ticks, it puts its newest weights (and a report) again: a sync swarm
+waits for them, and the first put may have been lost on a cut or lossy link; drones ignore a
+version they hold.
 
 Memory is bounded twice: samples waiting for the loop at `INBOX_BYTES` (16 MiB; beyond it they
 are dropped and counted "queue-full"), buffered episodes at `buffer_bytes` (64 MiB by default,
@@ -81,6 +86,7 @@ TICK_S = 1.0  # how often open episodes are checked for their close timeout
 INBOX_BYTES = 16 << 20  # samples waiting for the loop (~20 000 transitions of the default map)
 SWARM_SELECTOR = "epos"  # a swarm's drones choose their plans by EPOS over their tree
 RECEIVED_WINDOW = 256  # episodes whose received counts each report carries (an episode lasts > TICK_S)
+REPUBLISH_TICKS = 5  # ticks without a transition after which the newest weights go out again
 
 
 class SwarmEpisodes:
@@ -144,6 +150,7 @@ class Update:
     payload: bytes  # the weights envelope
     batch: Batch
     seconds: float
+    timing: dict[str, float] = field(default_factory=dict)  # seconds by step (learn's), for the report
 
 
 @dataclass
@@ -162,8 +169,11 @@ class LearnerService:
     rejected: Counter = field(default_factory=Counter)  # transitions refused before the buffer
     received: Counter = field(default_factory=Counter)  # episode → transitions that reached us
     _received_reported: bool = True  # no transition came in since the last report
+    _quiet_ticks: int = -1  # ticks since an update's publication with no transition since; -1: none pending
+    republished: int = 0  # times the newest weights went out again (on_tick)
     latest: bytes = b""  # the newest weights envelope (learn/latest's answer)
     busy: bool = False  # an update is running on its thread
+    assemble_s: float = 0.0  # seconds taking transitions in (on the loop) since the last update's report
     _start: float = field(default_factory=time.perf_counter)
 
     def __post_init__(self) -> None:
@@ -208,6 +218,13 @@ class LearnerService:
 
     def on_transition(self, key: str, payload: bytes, now: float) -> None:
         """A sample on learn/transition/<drone>; refused ones are counted, remote input never raises."""
+        t0 = time.perf_counter()
+        try:
+            self._on_transition(key, payload, now)
+        finally:
+            self.assemble_s += time.perf_counter() - t0
+
+    def _on_transition(self, key: str, payload: bytes, now: float) -> None:
         try:
             env = open_envelope(payload, self.keys.swarm)
             if env.kind is not Kind.LEARN or key != self.keys.learn_transition(env.sender):
@@ -228,16 +245,31 @@ class LearnerService:
     def _count_received(self, episode: int) -> None:
         self.received[episode] += 1
         self._received_reported = False
+        self._quiet_ticks = -1  # the swarm flies: the weights reached it
         if len(self.received) > 2 * RECEIVED_WINDOW:  # keep the newest window, in amortised O(1)
             for e in sorted(self.received)[:-RECEIVED_WINDOW]:
                 del self.received[e]
 
     def on_tick(self) -> None:
-        """The loop's tick: the received counts out, if transitions came in since the last report."""
-        if not self._received_reported:
+        """The loop's tick: the received counts out, if transitions came in since the last report —
+        and, once the run is over, on every tick: the orchestrator settles what was lost on a report
+        made after the last transition could have arrived, which a lossy link may delay or drop."""
+        if not self._received_reported or self.done:
             self.report({"ev": "received"})
+        if self._quiet_ticks < 0 or self.done or self.busy:
+            return
+        self._quiet_ticks += 1
+        if self._quiet_ticks >= REPUBLISH_TICKS:
+            # Nothing came in since an update went out: a sync swarm waits for this version, and its
+            # put (or its report) may have been lost on a cut or lossy link. Drones ignore the same
+            # version; version 0 needs none of this (drones fetch it from learn/latest as they start).
+            self._quiet_ticks = 0
+            self.republished += 1
+            self.put(self.keys.learn_weights, self.latest)
+            self.report({"ev": "weights", "episodes": [], "acted_with": [], "seconds": 0.0,
+                         "republished": self.republished})
 
-    def on_world_report(self, payload: bytes) -> None:
+    def on_world_report(self, payload: bytes, now: float | None = None) -> None:
         """A sample on world/report: the ground truth of an episode the swarm flew."""
         try:
             env = open_envelope(payload, self.keys.swarm)
@@ -248,7 +280,7 @@ class LearnerService:
             self._refused(rej)
             return
         if body["ev"] == "episode":
-            self.assembler.on_world_episode(body)
+            self.assembler.on_world_episode(body, now)
 
     def _refused(self, rej: EnvelopeRejected) -> None:
         self.rejected[rej.reason] += 1
@@ -275,22 +307,41 @@ class LearnerService:
         ro = replay_rollout(tr.learner.actor, critic, batch.obs, batch.actions, batch.rewards, batch.dones,
                             batch.mask, batch.infos)
         before = tr.episode
-        row = tr.learn(ro, time.perf_counter() - t0)
-        saved = tr.timings.get("checkpoint_s")
+        t1 = time.perf_counter()
+        row = tr.learn(ro, t1 - t0)
+        t2 = time.perf_counter()
+        saved, evals = tr.timings.get("checkpoint_s"), tr.timings.get("eval_s", 0.0)
         tr.record(row, before, self._start)
+        t3 = time.perf_counter()
+        evaluated = tr.timings.get("eval_s", 0.0) - evals
+        in_record = (tr.timings.get("checkpoint_s") or 0.0) - (saved or 0.0)
         if self.checkpoint_every_update and tr.timings.get("checkpoint_s") == saved:  # record did not save
             tr.save_checkpoint()
-        return Update(self.version, tr.episode, self._weights_payload(), batch, time.perf_counter() - t0)
+        t4 = time.perf_counter()
+        payload = self._weights_payload()
+        t5 = time.perf_counter()
+        # replay: the rollout rebuilt through the torch networks; ppo: the trainer's learn (its
+        # critic fill included); record: train.csv and TensorBoard, less the evaluation and the
+        # checkpoint it ran when due (counted under theirs)
+        timing = {"replay_s": t1 - t0, "ppo_s": t2 - t1, "record_s": t3 - t2 - evaluated - in_record,
+                  "eval_s": evaluated, "checkpoint_s": in_record + t4 - t3, "encode_s": t5 - t4}
+        return Update(self.version, tr.episode, payload, batch, t5 - t0, timing)
 
     def published(self, update: Update) -> None:
         """After an update: its weights out, the buffer told the newest version, the report."""
+        t0 = time.perf_counter()
         self._publish(update.payload)
+        self._quiet_ticks = 0
+        timing = {**update.timing, "publish_s": time.perf_counter() - t0, "assemble_s": self.assemble_s}
+        self.assemble_s = 0.0
         self.assembler.version = update.version
         b = update.batch
         self.log.info("update", version=update.version, episode=update.episode, episodes=list(b.episodes),
-                      masked=b.masked, seconds=round(update.seconds, 3))
+                      masked=b.masked, seconds=round(update.seconds, 3),
+                      **{k: round(v, 4) for k, v in timing.items()})
         self.report({"ev": "weights", "episodes": list(b.episodes), "acted_with": list(b.versions),
-                     "seconds": update.seconds})
+                     "batch_closed_by": list(b.closed_by), "batch_masked": b.masked,
+                     "seconds": update.seconds, "timing": timing})
         if self.done:
             self.report({"ev": "done"})
 
@@ -306,12 +357,17 @@ class LearnerService:
     # --- reports --------------------------------------------------------------------------------
 
     def counts(self) -> dict[str, Any]:
-        c = self.assembler.counts
-        drops = ("stale", "episodes-empty", "masked")
+        a = self.assembler
+        c = a.counts
+        drops = ("stale", "episodes-empty", "masked", "did-not-fly")
         refused = Counter(self.rejected)
         refused.update({k: v for k, v in c.items() if k not in drops})
         return {"refused": dict(refused), "stale": c["stale"], "masked": c["masked"],
-                "episodes_empty": c["episodes-empty"]}
+                "episodes_empty": c["episodes-empty"],
+                # which drones the masked steps were, how many the world said were never flown, and
+                # why each episode closed (assembly.py): what a dead or cut-off drone cost
+                "masked_by_drone": {str(d): n for d, n in sorted(a.masked_by_drone.items())},
+                "did_not_fly": c["did-not-fly"], "closed_by": dict(a.closed_by), "republished": self.republished}
 
     def report(self, body: dict[str, Any]) -> None:
         recent = sorted(self.received.items())[-RECEIVED_WINDOW:]
@@ -440,7 +496,7 @@ async def _serve(service: LearnerService, keys: Keys, queue: asyncio.Queue, inbo
                 if kind == "transition":
                     service.on_transition(item[1], item[2], time.monotonic())
                 elif kind == "world":
-                    service.on_world_report(item[2])
+                    service.on_world_report(item[2], time.monotonic())
                 elif kind == "latest":
                     _answer(service, keys, item[2])
                 elif kind == "tick":

@@ -31,6 +31,7 @@ from typing import Any
 from dorl_runtime.agent.flight import COMM_KINDS
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.world_protocol import WorldCommand
+from dorl_runtime.agent.roles import ORCHESTRATOR
 from dorl_runtime.agent.zconf import Credentials
 from dorl_runtime.env.episodes import summarise_means
 from dorl_runtime.swarm.fly_faults import FlyFaultInjector, WorldProcess, check_fly_plan
@@ -63,6 +64,7 @@ class EpisodeAccount:
     fliers: list[int] = field(default_factory=list)  # drones able to fly as the episode started
     missing: dict[int, dict[int, str]] = field(default_factory=dict)  # period → drone → why it did not fly
     unreported: dict[int, str] = field(default_factory=dict)  # drones whose account did not come, and why
+    rejoined: dict[int, int] = field(default_factory=dict)  # drones taken back mid-episode → the period
 
     def complete(self, drones: list[int]) -> bool:
         return self.world is not None and all(d in self.flown for d in drones)
@@ -81,10 +83,10 @@ async def swarm_fly(spec: FlySpec) -> dict[str, Any]:
     # the state file lives in the scratch folder, beside the router's socket, and goes with it
     world = WorldProcess(processes, observer, spec.world_args,
                          os.path.join(os.path.dirname(processes.socket_path), "world-state.json"), sw.ready_timeout_s)
-    faults = FlyFaultInjector(processes, plan, world) if plan is not None else None
+    faults = FlyFaultInjector(processes, plan, world, take_back=spec.method != "greedy") if plan is not None else None
     try:
         await processes.start_router()
-        observer.open(processes.router_socket, creds, sw.lease_ms)
+        observer.open(processes.router_socket, processes.credentials_for(ORCHESTRATOR), sw.lease_ms)
         world.spawn()
         processes.spawn_agents()
         t0 = time.monotonic()
@@ -146,8 +148,11 @@ async def _episode(observer: SwarmObserver, processes: SwarmProcesses, spec: Fly
     acc = EpisodeAccount(episode, seed, fliers=_able(processes, faults, episode, spec.swarm.agents))
 
     def waiting() -> list[int]:
-        """Whose account the episode waits for: those that flew from its start and can still report."""
-        return [d for d in acc.fliers if _why_out(processes, faults, episode, d) is None]
+        """Whose account the episode waits for: those that flew from its start and can still
+        report, and those taken back since whose process still runs."""
+        back = [d for d in acc.rejoined if hasattr(processes, "agent") and processes.agent(d) is not None
+                and processes.agent(d).alive() and not processes.agent(d).frozen]
+        return sorted({*(d for d in acc.fliers if _why_out(processes, faults, episode, d) is None), *back})
 
     q = observer.listen()
     try:
@@ -174,6 +179,8 @@ async def _episode(observer: SwarmObserver, processes: SwarmProcesses, spec: Fly
                     _note_missing(acc, processes, faults, body)
             elif body["ev"] == "flown" and isinstance(body.get("agent"), int):
                 acc.flown[body["agent"]] = body
+            elif body["ev"] == "rejoined" and isinstance(body.get("agent"), int) and isinstance(body.get("t"), int):
+                acc.rejoined[body["agent"]] = body["t"]
             elif body["ev"] == "period" and faults is not None and isinstance(body.get("t"), int):
                 faults.on_period(episode, body["t"])
     finally:
@@ -239,6 +246,7 @@ def _report(spec: FlySpec, accounts: list[EpisodeAccount], wire, startup_s: floa
                                   for t, m in sorted(a.missing.items()) if m},
                       "closed_by": a.world.get("closed_by", []), "refused": a.world.get("refused", {}),
                       "accounts": sorted(a.flown),
+                      "rejoined": {str(d): t for d, t in sorted(a.world.get("rejoined", {}).items())},
                       "unreported": {str(d): why for d, why in sorted(a.unreported.items())}} for a in accounts],
         "timeouts": timeouts,
         "faults": [r.to_json() for r in faults.records] if faults is not None else [],

@@ -24,10 +24,12 @@ What, on a drone:
                the period it did not fly on.
     freeze     SIGSTOP. Within its Zenoh lease nobody notices (the runs wait); past it, as killed.
     unfreeze   SIGCONT.
-    restart    a new incarnation: the process is killed now if it runs, and started again when the
-               episode ends, before the next one starts. A drone joins at an episode start: its
-               token mid-episode would put it into the survivors' next runs, which it has no part
-               in. `duration_s` on a kill is a restart that long after the kill.
+    restart    a new incarnation: the process is killed now if it runs, and started again as soon as
+               it is reaped; the swarm takes it back at a period (agent/flight.py: the members'
+               vote in the observation round, a welcome, the world's whereabouts). Greedy drones
+               and training swarms take nobody back mid-episode: there the new incarnation starts
+               when the episode ends, before the next one. `duration_s` on a kill is a restart
+               that long after the kill.
     partition, heal, delay, loss, clear: on the drone's veth link (`--netns`), as in `swarm up`.
 On "world" (kill and freeze need duration_s: without the world no period closes):
     restart    SIGKILL, and a new world at once on the same state file (`dorl world --state`): it
@@ -50,10 +52,8 @@ On "learner" (a training swarm, `dorl swarm train --faults`; swarm/train.py's Le
 What stays. A fault holds until its duration_s or a later fault undoes it, across episodes too: a
 drone frozen for good stays out of the later episodes, and the swarm's runs go on without it.
 
-Not in this task: a drone that comes back mid-episode — thawed or healed after its lease ran out —
-is out of step with the survivors (it goes on with the period it was frozen in, and its token puts
-it into their next runs, which then wait on it up to the drones' run timeout). Plans should thaw
-and heal between episodes' runs, or past the last episode.
+A drone that comes back mid-episode with its process intact — thawed or healed after its lease ran
+out — is taken back the same way (the welcome makes it abandon the period it was still in).
 """
 
 from __future__ import annotations
@@ -74,6 +74,7 @@ from dorl_runtime.swarm.spec import SwarmError
 
 log = get_logger("dorl.swarm")
 RESTART_NOTE = "a drone joins at an episode start: its new incarnation started when the episode ended"
+TAKE_BACK_NOTE = "its new incarnation started at once; the swarm takes it back at a period"
 LOSES_THE_DRONE = {"kill": "killed", "freeze": "frozen", "partition": "partitioned", "restart": "restarted"}
 
 
@@ -174,9 +175,12 @@ class FlyFaultInjector(FaultInjector):
     times them by episode and period, acts on the world service too, and starts a restarted
     drone's new incarnation between episodes."""
 
-    def __init__(self, processes: SwarmProcesses, plan: FaultPlan, world: WorldProcess, learner=None) -> None:
+    def __init__(self, processes: SwarmProcesses, plan: FaultPlan, world: WorldProcess, learner=None,
+                 take_back: bool = False) -> None:
         """`learner`: a training swarm's learner process (swarm/train.py's LearnerProcess: child(),
-        kill(), restart(), link_id, defer_restarts), the target "learner"; None in a flying swarm."""
+        kill(), restart(), link_id, defer_restarts), the target "learner"; None in a flying swarm.
+        `take_back`: the drones take a restarted drone back mid-episode (not greedy ones), so its
+        new incarnation starts at once."""
         records = [FlyFaultRecord(f, []) for f in plan.faults]
         super().__init__(processes, records, list(processes.spec.agents))
         self.world = world
@@ -185,6 +189,7 @@ class FlyFaultInjector(FaultInjector):
         self.episode: int | None = None  # the episode in flight; None between episodes
         self.period_in_flight = 0
         self._restarts: dict[int, FlyFaultRecord] = {}  # drones to start again once the episode ends
+        self.take_back = take_back
 
     # --- the episodes ----------------------------------------------------------------------------
 
@@ -259,8 +264,10 @@ class FlyFaultInjector(FaultInjector):
                   and r.fault.action in LOSES_THE_DRONE]
         for rec in sorted(struck, key=lambda r: r.applied_t, reverse=True):
             if rec.landed_episode == episode:
-                return self._what(rec) + ("; undone since, it flies again from an episode start"
-                                          if rec.undone_t is not None and rec.fault.action != "restart" else "")
+                if rec.undone_t is None or (rec.fault.action == "restart" and not self.take_back):
+                    return self._what(rec)
+                return self._what(rec) + ("; undone since: the swarm takes it back at a period" if self.take_back
+                                          else "; undone since, it flies again from an episode start")
             if rec.undone_t is None and rec.fault.action != "restart":
                 return self._what(rec)
         return None
@@ -308,6 +315,8 @@ class FlyFaultInjector(FaultInjector):
             if owner is sub:  # a kill's restart, deferred to the episode's end: it belongs to the kill
                 self._restarts[drone] = rec
                 rec.note = RESTART_NOTE
+        if getattr(sub, "note", None) == TAKE_BACK_NOTE:  # a kill's restart at once: noted on the kill
+            rec.note = TAKE_BACK_NOTE
         if self._learner_restart is sub:  # the learner's, likewise
             self._learner_restart = rec
             rec.note = "the new learner incarnation starts once the episode in flight ends"
@@ -351,11 +360,13 @@ class FlyFaultInjector(FaultInjector):
             child.signal(signal.SIGKILL)
             self._killed.add(drone)
             self._track(asyncio.get_running_loop().create_task(asyncio.to_thread(child.proc.wait)))
-        if self.episode is not None:
+        if self.episode is not None and not self.take_back:
             self._restarts[drone] = rec  # started in end_episode, once the kill is reaped
             if isinstance(rec, FlyFaultRecord):
                 rec.note = RESTART_NOTE
             return
+        if self.episode is not None:
+            rec.note = TAKE_BACK_NOTE
         self._track(asyncio.get_running_loop().create_task(self._start_when_reaped(drone, child)))
 
     async def _start_when_reaped(self, drone: int, child) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections import Counter
 from collections.abc import Callable
 
 import zenoh
@@ -48,6 +49,9 @@ class SwarmObserver:
         # its reports' envelope and body, and when (monotonic) the last of them arrived
         self.runs: dict[int, tuple[int, int]] = {}
         self.runs_seen: dict[int, float] = {}
+        # agent → the newest incarnation it reported from: an older lifetime's report is a replay
+        self.incarnations: dict[int, int] = {}
+        self.refused: Counter = Counter()  # reports refused, by reason
         self._samples: asyncio.Queue = asyncio.Queue()
         self._listeners: list[asyncio.Queue] = []
         self._subs: list = []
@@ -97,8 +101,11 @@ class SwarmObserver:
                         q.put_nowait(body)
                     continue
                 body = unpack_map(env.body, {"ev": str, "agent": int})
+                self._check_agent_report(key, env, body)
             except EnvelopeRejected as rej:
-                log.warning("report rejected", key=key, reason=rej.reason)
+                self.refused[rej.reason] += 1
+                if self.refused[rej.reason] <= 3:
+                    log.warning("report rejected", key=key, reason=rej.reason, detail=rej.detail[:80])
                 continue
             rejected = body.get("rejected")
             self.runs[body["agent"]] = (env.run, rejected if type(rejected) is int else 0)
@@ -110,6 +117,17 @@ class SwarmObserver:
                     self.sparse[body["agent"]] = body["sparse"]
             for q in self._listeners:
                 q.put_nowait(body)
+
+    def _check_agent_report(self, key: str, env, body: dict) -> None:
+        """A report is agent k's only on k's key (the router lets only k's user write there), with k
+        as its sender and in k's newest lifetime."""
+        agent = body["agent"]
+        if env.sender != Keys.last_chunk(key) or env.sender != str(agent):
+            raise EnvelopeRejected("sender-mismatch", f"agent {agent} as {env.sender[:20]} on {key[-40:]}")
+        newest = self.incarnations.get(agent, -1)
+        if env.incarnation < newest:
+            raise EnvelopeRejected("stale-incarnation", f"agent {agent} incarnation {env.incarnation} < {newest}")
+        self.incarnations[agent] = env.incarnation
 
     async def wait_formed(self, agents: list[int], timeout: float, exited: Callable[[], list[str]],
                           fresh: bool = False) -> None:

@@ -29,6 +29,7 @@ from dataclasses import replace
 
 from dorl_runtime.agent.commands import RunCommand
 from dorl_runtime.agent.keys import Keys
+from dorl_runtime.agent.roles import ORCHESTRATOR
 from dorl_runtime.agent.zconf import Credentials
 from dorl_runtime.epos.costs import needs_goal
 from dorl_runtime.epos.dataset import read_dataset
@@ -91,7 +92,7 @@ class Swarm:
         spec = self.spec
         if spec.local:
             await self.processes.start_router()
-            self.observer.open(self.processes.router_socket, self.creds, spec.lease_ms)
+            self.observer.open(self.processes.router_socket, self.processes.credentials_for(ORCHESTRATOR), spec.lease_ms)
             self.processes.spawn_agents()
         else:  # join a running swarm as an observer
             self.observer.open(spec.connect, spec.credentials, spec.lease_ms)

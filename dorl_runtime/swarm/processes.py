@@ -24,7 +24,9 @@ import socket
 import subprocess
 import sys
 import tempfile
+from pathlib import Path
 
+from dorl_runtime.agent import roles
 from dorl_runtime.agent.zconf import Credentials
 from dorl_runtime.swarm.children import Child, Children, dorl_command
 from dorl_runtime.swarm.netns import Topology, delete_namespaces, netem_available
@@ -156,12 +158,19 @@ class SwarmProcesses:
         listen.append(self.router_socket)
         if self.topology is not None:
             await self._start_relays()
-        argv = dorl_command("router", "--lease-ms", str(spec.lease_ms), *sum((["--listen", l] for l in listen), []))
+        # Every process its own user (agent/roles.py): the router enforces what each may say.
+        dictionary = roles.write_dictionary(Path(self._tmp) / "users.txt", self.credentials, spec.swarm,
+                                            roles.swarm_users(spec.agents))
+        argv = dorl_command("router", "--lease-ms", str(spec.lease_ms), *sum((["--listen", l] for l in listen), []),
+                            "--auth-file", str(dictionary), "--roles", spec.swarm)
         router = self.children.spawn(
-            "router", argv, env=self._auth_env(), stdout=subprocess.PIPE,
+            "router", argv, env=self._auth_env(None), stdout=subprocess.PIPE,
             netns=self.topology.router_ns if self.topology else None,
         )
-        await self._wait_router(router)
+        try:
+            await self._wait_router(router)
+        finally:
+            dictionary.unlink(missing_ok=True)  # read at the router's start: no passwords left on disk
 
     async def _start_relays(self) -> None:
         faults = self.spec.faults.faults if self.spec.faults else ()
@@ -191,7 +200,7 @@ class SwarmProcesses:
     def spawn_agent(self, agent: int) -> Child:
         # Spawned from the loop's (main) thread: PR_SET_PDEATHSIG follows the spawning thread.
         return self.children.spawn(
-            f"agent-{agent}", self.agent_argv(agent), env=self._auth_env(),
+            f"agent-{agent}", self.agent_argv(agent), env=self._auth_env(roles.agent_user(agent)),
             netns=self.topology.agent_ns(agent) if self.topology else None,
         )
 
@@ -221,16 +230,25 @@ class SwarmProcesses:
         the physics stand-in is no drone, and its links are not the drones' links."""
         argv = dorl_command("world", "--swarm", self.spec.swarm, "--connect", f"tcp/127.0.0.1:{self.port}",
                             "--lease-ms", str(self.spec.lease_ms), *args)
-        return self.children.spawn("world", argv, env=self._auth_env(),
+        return self.children.spawn("world", argv, env=self._auth_env(roles.WORLD),
                                    netns=self.topology.router_ns if self.topology else None)
 
     def world(self) -> Child | None:
         return self.children.get("world")
 
-    def _auth_env(self) -> dict:
+    def credentials_for(self, user: str) -> Credentials:
+        """Role `user`'s credentials in this swarm (agent/roles.py)."""
+        return roles.role_credentials(self.credentials, self.spec.swarm, user)
+
+    def _auth_env(self, user: str | None) -> dict:
+        """A child's environment: role `user`'s credentials only (none for the router itself)."""
         env = dict(os.environ)
-        env["DORL_ZENOH_USER"] = self.credentials.user
-        env["DORL_ZENOH_PASSWORD"] = self.credentials.password
+        env.pop("DORL_ZENOH_USER", None)
+        env.pop("DORL_ZENOH_PASSWORD", None)
+        if user is not None:
+            creds = self.credentials_for(user)
+            env["DORL_ZENOH_USER"] = creds.user
+            env["DORL_ZENOH_PASSWORD"] = creds.password
         env["TMPDIR"] = self._tmp  # what the children write there goes with the scratch folder
         return env
 

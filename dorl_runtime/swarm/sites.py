@@ -52,8 +52,10 @@ import subprocess
 import sys
 import tempfile
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
+from dorl_runtime.agent import roles
 from dorl_runtime.agent.zconf import Credentials
 from dorl_runtime.swarm.children import Child, Children, dorl_command
 from dorl_runtime.swarm.fly_remote import RemoteFlySpec, fly_remote
@@ -153,14 +155,20 @@ class TwoSites:
             upstream = f"tcp/{self.link.addr_a}:{RELAY_PORT}"
             self.shaped_by = "relay"
         port = str(NETNS_ROUTER_PORT)
+        # Both routers enforce the swarm's roles (agent/roles.py): A knows router B as a user, B
+        # trusts the site link's interface (the link it opened to A carries no user of B's).
+        everyone = roles.swarm_users(range(spec.drones))
         await self._router("router-a", self.site_a, ["--listen", f"tcp/0.0.0.0:{port}",
-                                                     "--listen", self.trigger_endpoint])
-        await self._router("router-b", self.site_b, ["--listen", f"tcp/0.0.0.0:{port}", "--connect", upstream])
+                                                     "--listen", self.trigger_endpoint],
+                           everyone + [f"{roles.ROUTER_PREFIX}b"], None)
+        await self._router("router-b", self.site_b, ["--listen", f"tcp/0.0.0.0:{port}", "--connect", upstream,
+                                                     "--trust-interface", self.link.if_b],
+                           everyone, f"{roles.ROUTER_PREFIX}b")
 
     def spawn_world(self, args: list[str]) -> Child:
         """The world service beside router A, with `args` (--config/--set, and --state/--incarnation
         when the orchestrator restarts it)."""
-        return self._beside_router("world", "a", dorl_command("world", *self._joining(), *args))
+        return self._beside_router("world", "a", dorl_command("world", *self._joining(), *args), roles.WORLD)
 
     def spawn_drones(self) -> None:
         spec = self.spec
@@ -169,16 +177,17 @@ class TwoSites:
                 argv = [sys.executable, "-m", "dorl_runtime.agent", "--id", str(drone), "--swarm", spec.swarm,
                         "--connect", f"tcp/{link.router_addr}:{NETNS_ROUTER_PORT}", "--lease-ms", str(spec.lease_ms),
                         *spec.agent_args]
-                self.children.spawn(f"drone-{drone}", argv, env=self._env(), netns=link.netns)
+                self.children.spawn(f"drone-{drone}", argv, env=self._env(roles.agent_user(drone)),
+                                    netns=link.netns)
 
     def _joining(self) -> list[str]:
         """The options of a service beside a router: the swarm, that router, the lease."""
         return ["--swarm", self.spec.swarm, "--connect", f"tcp/127.0.0.1:{NETNS_ROUTER_PORT}",
                 "--lease-ms", str(self.spec.lease_ms)]
 
-    def _beside_router(self, name: str, site: str, argv: list[str]) -> Child:
+    def _beside_router(self, name: str, site: str, argv: list[str], user: str) -> Child:
         ns = {"a": self.site_a, "b": self.site_b}[site].router_ns
-        return self.children.spawn(name, argv, env=self._env(), netns=ns)
+        return self.children.spawn(name, argv, env=self._env(user), netns=ns)
 
     def world(self) -> Child | None:
         return self.children.get("world")
@@ -186,24 +195,39 @@ class TwoSites:
     def agent(self, drone: int) -> Child | None:
         return self.children.get(f"drone-{drone}")
 
-    async def _router(self, name: str, site: Topology, listen_connect: list[str]) -> Child:
-        argv = dorl_command("router", "--lease-ms", str(self.spec.lease_ms), *listen_connect)
-        router = self.children.spawn(name, argv, env=self._env(), stdout=subprocess.PIPE, netns=site.router_ns)
+    async def _router(self, name: str, site: Topology, listen_connect: list[str], users: list[str],
+                      user: str | None) -> Child:
+        """Router `name` of `site`, enforcing the roles of `users`; `user`: its own, where it
+        logs in to another router."""
+        dictionary = roles.write_dictionary(Path(self.tmp) / f"{name}-users.txt", self.credentials, self.spec.swarm,
+                                            users)
+        argv = dorl_command("router", "--lease-ms", str(self.spec.lease_ms), *listen_connect,
+                            "--auth-file", str(dictionary), "--roles", self.spec.swarm)
+        router = self.children.spawn(name, argv, env=self._env(user), stdout=subprocess.PIPE, netns=site.router_ns)
         loop = asyncio.get_running_loop()
         try:
             line = await asyncio.wait_for(loop.run_in_executor(None, router.proc.stdout.readline),
                                           self.spec.ready_timeout_s)
         except TimeoutError:
             line = b""
+        dictionary.unlink(missing_ok=True)  # read at the router's start: no passwords left on disk
         if not line.startswith(b"dorl-router ready"):
             raise SwarmError(f"{name} did not start (exit {router.proc.poll()}); see {self.children.log_dir}/{name}.log")
         return router
 
-    def _env(self) -> dict:
+    def credentials_for(self, user: str) -> Credentials:
+        """Role `user`'s credentials in this swarm (agent/roles.py)."""
+        return roles.role_credentials(self.credentials, self.spec.swarm, user)
+
+    def _env(self, user: str | None) -> dict:
+        """A child's environment: role `user`'s credentials only (none: a router that logs in nowhere)."""
         env = dict(os.environ)
-        env.pop("DORL_AGENT_ID", None)
-        env.update(DORL_ZENOH_USER=self.credentials.user, DORL_ZENOH_PASSWORD=self.credentials.password,
-                   TMPDIR=self.tmp)
+        for name in ("DORL_AGENT_ID", "DORL_ZENOH_USER", "DORL_ZENOH_PASSWORD"):
+            env.pop(name, None)
+        if user is not None:
+            creds = self.credentials_for(user)
+            env.update(DORL_ZENOH_USER=creds.user, DORL_ZENOH_PASSWORD=creds.password)
+        env["TMPDIR"] = self.tmp
         return env
 
     def exited(self) -> list[str]:
@@ -245,7 +269,8 @@ class TrainingSites(TwoSites):
         self.spawn_drones()
 
     def spawn_learner(self, args: list[str]) -> Child:
-        return self._beside_router("learner", self.learner_site, dorl_command("learner", *self._joining(), *args))
+        return self._beside_router("learner", self.learner_site, dorl_command("learner", *self._joining(), *args),
+                                   roles.LEARNER)
 
     def learner(self) -> Child | None:
         return self.children.get("learner")

@@ -40,6 +40,20 @@ version the drones hold and re-publishes it (they ignore the same version).
            learns exactly what `dorl train` learns. The new incarnation starts when no episode is in
            flight, and the next episode starts once it reports. Every wait for a version is bounded
            (`version_timeout_s`), and a new incarnation ends it.
+Drones and the world fail as in `swarm fly`. A drone killed (or frozen, or cut off) mid-episode:
+the survivors fly the period and the next ones without it; the learner does not wait for its
+steps — the world's episode report says which periods it never flew, and a step it flew but whose
+transition never came is waited for `world_grace_s` (5 s) after that report — and masks them,
+counted per drone (the report's `masks`, `episodes_missing` names who and why). Both modes learn
+from such an episode with its mask: re-flying it would not bring the dead drone back. In sync
+mode the orchestrator waits only for the drones that can still fly to install each version. The
+world restarted: it resumes its episode from its state file and the drones ask again (bounded),
+so nothing is lost. A lossy link to the learner (TCP under Zenoh: loss turns into retransmission
+delay, and into lost transitions only when a session's lease runs out): what was lost is counted
+exactly on the learner's reports, settled on one made after the last update (`transitions.settled`);
+in sync mode each batch's wait for its version is bounded and reported (`sync_waits`: how long,
+which episodes closed short and why), and a learner whose update's put may have been lost puts
+its newest weights again after 5 quiet seconds (`masks.weights_republished`).
 The report counts, per episode, the transitions the drones sent and those the learner said it
 received (its `received` counts, summed over its incarnations): the difference was lost — on a
 cut link, with no learner to take it, or in a killed learner's buffer. It names the faults (when
@@ -63,6 +77,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from dorl_runtime.agent import roles
 from dorl_runtime.agent.envelope import EnvelopeRejected, Kind, open_envelope, unpack_map
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.learning_protocol import LEARNER_SENDER
@@ -72,7 +87,7 @@ from dorl_runtime.env.vecenv import episode_seed
 from dorl_runtime.logs import get_logger
 from dorl_runtime.swarm.children import Child, dorl_command
 from dorl_runtime.swarm.faults import LEARNER
-from dorl_runtime.swarm.fly import EpisodeAccount, FlySpec, _communication, _episode
+from dorl_runtime.swarm.fly import EpisodeAccount, FlySpec, _communication, _episode, _why_out
 from dorl_runtime.swarm.fly_faults import FlyFaultInjector, WorldProcess, check_fly_plan
 from dorl_runtime.swarm.netns import netem_available
 from dorl_runtime.swarm.observer import SwarmObserver
@@ -82,7 +97,8 @@ from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
 
 log = get_logger("dorl.swarm")
 TRAIN_MODES = ("sync", "async")
-SETTLE_S = 3.0  # after the last episode: how long the learner's received counts may take to come in
+SETTLE_S = 10.0  # after the last update: bound on the learner's received counts coming in (a lossy link)
+SETTLED_AFTER_S = 1.5  # a learner report made this long after the last update counts all that reached it
 
 
 @dataclass
@@ -145,7 +161,7 @@ class TrainingProcesses(SwarmProcesses):
             endpoint, netns = f"tcp/{link.router_addr}:{port}", link.netns
         argv = dorl_command("learner", "--swarm", self.spec.swarm, "--connect", endpoint,
                             "--lease-ms", str(self.spec.lease_ms), *args)
-        return self.children.spawn("learner", argv, env=self._auth_env(), netns=netns)
+        return self.children.spawn("learner", argv, env=self._auth_env(roles.LEARNER), netns=netns)
 
     def learner(self) -> Child | None:
         return self.children.get("learner")
@@ -171,6 +187,9 @@ class LearningTracker:
         self.published_at: dict[int, float] = {}
         self.installed_at: dict[int, dict[int, float]] = {}
         self.rejected = 0  # learner reports that were not
+        self.heard_at = -1.0  # when (monotonic, here) the newest incarnation's last report came
+        self.masks: dict[int, dict[str, Any]] = {}  # incarnation → its mask counts (learner's counts())
+        self.batches: list[dict[str, Any]] = []  # each update's episodes, why each closed, steps masked
         self._changed = asyncio.Event()
         self._drone_q = observer.listen()
         self._learn_q: asyncio.Queue = asyncio.Queue()
@@ -183,6 +202,17 @@ class LearningTracker:
                 pass
 
         self._sub = observer.session.declare_subscriber(keys.learn_report, on_report)
+        # the learner's liveliness: a sync wait on a learner nobody can reach ends early, saying so
+        self.gone_since: float | None = None  # the newest incarnation's token went away then (monotonic)
+
+        def on_alive(sample) -> None:
+            gone = sample.kind == zenoh.SampleKind.DELETE
+            try:
+                loop.call_soon_threadsafe(self._on_alive, str(sample.key_expr).rsplit("/", 1)[-1], gone)
+            except RuntimeError:
+                pass
+
+        self._alive_sub = observer.session.liveliness().declare_subscriber(keys.learn_alive_all, on_alive)
         self._observer = observer
         self._tasks = [asyncio.create_task(self._pump_drones()), asyncio.create_task(self._pump_learner())]
 
@@ -209,6 +239,11 @@ class LearningTracker:
             self._note(env.incarnation, body)
             self._poke()
 
+    def _on_alive(self, incarnation: str, gone: bool) -> None:
+        if incarnation.isdigit() and int(incarnation) >= self.incarnation:
+            self.gone_since = (self.gone_since or time.monotonic()) if gone else None
+            self._poke()
+
     def _note(self, incarnation: int, body: dict[str, Any]) -> None:
         # the newest incarnation's newest version is the learner's state; a dead one's late
         # report still tells what it counted and received
@@ -216,6 +251,14 @@ class LearningTracker:
                                               and body["version"] >= self.learner["version"]):
             self.learner, self.incarnation = body, incarnation
         self.incarnations[incarnation] = body
+        if incarnation == self.incarnation:
+            self.heard_at = time.monotonic()
+        self.masks[incarnation] = {k: body.get(k) for k in ("masked_by_drone", "did_not_fly", "closed_by",
+                                                            "republished")}
+        if body["ev"] == "weights" and body.get("episodes"):
+            self.batches.append({"version": body["version"], "episodes": body["episodes"],
+                                 "closed_by": body.get("batch_closed_by", []),
+                                 "masked": body.get("batch_masked", 0)})
         for pair in body.get("received", []):
             if isinstance(pair, list) and len(pair) == 2 and all(type(x) is int for x in pair):
                 key = (incarnation, pair[0])
@@ -255,6 +298,28 @@ class LearningTracker:
                 out[k] += body.get(k) or 0
         return out
 
+    def mask_counts(self) -> dict[str, Any]:
+        """What the learner masked, summed over its incarnations: steps per drone, steps the world
+        said were never flown, and why its episodes closed (learner/assembly.py)."""
+        by_drone: dict[str, int] = {}
+        closed: dict[str, int] = {}
+        did_not_fly = 0
+        for m in self.masks.values():
+            for d, n in (m.get("masked_by_drone") or {}).items():
+                by_drone[d] = by_drone.get(d, 0) + n
+            for why, n in (m.get("closed_by") or {}).items():
+                closed[why] = closed.get(why, 0) + n
+            did_not_fly += m.get("did_not_fly") or 0
+        return {"masked_by_drone": dict(sorted(by_drone.items(), key=lambda kv: int(kv[0]))),
+                "did_not_fly": did_not_fly, "closed_by": closed,
+                "weights_republished": sum(m.get("republished") or 0 for m in self.masks.values()),
+                "counted": "masked_by_drone: steps the learner masked, per drone (a drone killed, frozen or cut "
+                           "off sends nothing); did_not_fly: of them, steps the world's episode report says the "
+                           "drone never flew; closed_by: why each episode closed (complete, moved-on, "
+                           "world-grace: flown steps still missing a while after the world's report, timeout); "
+                           "weights_republished: times the learner put its newest weights again, nothing having "
+                           "come in since it published them (a sync swarm waits on them: the put may have been lost)"}
+
     def _poke(self) -> None:
         self._changed.set()
         self._changed = asyncio.Event()
@@ -285,10 +350,11 @@ class LearningTracker:
         for t in self._tasks:
             t.cancel()
         self._observer.unlisten(self._drone_q)
-        try:
-            self._sub.undeclare()
-        except Exception:  # the session may be gone already; we are leaving anyway
-            pass
+        for sub in (self._sub, self._alive_sub):
+            try:
+                sub.undeclare()
+            except Exception:  # the session may be gone already; we are leaving anyway
+                pass
 
 
 class LearnerProcess:
@@ -351,6 +417,8 @@ class _Run:
     accounts: list[EpisodeAccount] = field(default_factory=list)
     next_number: int = 0
     reflown: int = 0
+    sync_waits: list[dict[str, Any]] = field(default_factory=list)  # per sync batch (_sync_wait)
+    settled: str = ""  # how the final received counts were settled (swarm_train)
 
 
 async def swarm_train(spec: TrainSpec, processes: TrainingProcesses | None = None) -> dict[str, Any]:
@@ -365,7 +433,6 @@ async def swarm_train(spec: TrainSpec, processes: TrainingProcesses | None = Non
     keys = Keys(sw.swarm)
     if processes is None:
         processes = TrainingProcesses(sw, sw.credentials or Credentials("dorl", secrets.token_urlsafe(18)))
-    creds = processes.credentials
     observer = SwarmObserver(keys)
     tracker: LearningTracker | None = None
     world = WorldProcess(processes, observer, spec.world_args,
@@ -377,7 +444,7 @@ async def swarm_train(spec: TrainSpec, processes: TrainingProcesses | None = Non
     learner_proc: LearnerProcess | None = None
     try:
         await processes.start_router()
-        observer.open(processes.router_socket, creds, sw.lease_ms)
+        observer.open(processes.router_socket, processes.credentials_for(roles.ORCHESTRATOR), sw.lease_ms)
         tracker = LearningTracker(observer, keys)
         learner_proc = LearnerProcess(processes, tracker, spec)
         faults = FlyFaultInjector(processes, plan, world, learner_proc) if plan is not None else None
@@ -403,8 +470,7 @@ async def swarm_train(spec: TrainSpec, processes: TrainingProcesses | None = Non
                            spec.version_timeout_s, processes.exited)
         train_s = time.monotonic() - t1
         sent = sum(_sent(a) for a in run.accounts)
-        await tracker.wait(lambda: sum(tracker.received_in(a.episode) for a in run.accounts) >= sent,
-                           "", SETTLE_S, processes.exited, fail=False)  # short of it: lost
+        run.settled = await _settle(tracker, run, sent, processes)
         wire = await asyncio.to_thread(meter.wire_bytes)
         learner = dict(tracker.learner)
     finally:
@@ -421,6 +487,21 @@ async def swarm_train(spec: TrainSpec, processes: TrainingProcesses | None = Non
         await observer.close()
         await processes.close()
     return _report(spec, run, learner, tracker, wire, startup_s, train_s, first, faults, learner_proc)
+
+
+async def _settle(tracker: LearningTracker, run: _Run, sent: int, processes: TrainingProcesses) -> str:
+    """Wait (bounded) until the learner's received counts are final: every sent transition
+    received, or a report made after the last one could have arrived (the learner reports on
+    every tick once it is done); what is still short then was lost. Says which."""
+    done_at = time.monotonic()
+
+    def all_in() -> bool:  # per episode: a dead drone's transitions must not make good another's lost
+        return all(tracker.received_in(a.episode) >= _sent(a) for a in run.accounts)
+
+    if await tracker.wait(lambda: all_in() or tracker.heard_at >= done_at + SETTLED_AFTER_S,
+                          "", SETTLE_S, processes.exited, fail=False):
+        return "all received" if all_in() else "a learner report after the last update"
+    return f"no learner report within {SETTLE_S:.0f} s of the last update: received may be short"
 
 
 def _sent(acc: EpisodeAccount) -> int:
@@ -444,22 +525,55 @@ async def _train_sync(spec: TrainSpec, observer: SwarmObserver, processes: Train
     """Batches of `envs` episodes, each flown with the newest version by every drone; a batch
     the learner lost with a killed incarnation is flown again (module docstring)."""
     drones, exited = spec.swarm.agents, processes.exited
+
+    def flying() -> list[int]:
+        # a drone killed, frozen or held out by a fault installs nothing: waiting for it would hang
+        # the run; it is waited for again once it runs (a restarted drone fetches the newest version)
+        return [d for d in drones if _why_out(processes, faults, run.next_number, d) is None]
+
     while True:
         learned, v, inc = tracker.learner["episode"], tracker.version, tracker.incarnation
         if learned >= spec.episodes:
             return
-        await tracker.wait(lambda: all(tracker.drones.get(d, -1) >= v for d in drones),
+        await tracker.wait(lambda: all(tracker.drones.get(d, -1) >= v for d in flying()),
                            f"the drones did not all install version {v}", spec.version_timeout_s, exited)
         size = min(spec.envs, spec.episodes - learned)
         flown = 0
         while flown < size and tracker.incarnation == inc:
             await _fly(observer, processes, fly, run, episode_seed(spec.seed, learned + flown), faults)
             flown += 1
-        await tracker.wait(lambda: tracker.incarnation != inc or tracker.learner["episode"] >= learned + size,
-                           f"the learner did not learn from episodes {learned}..{learned + size - 1}",
-                           spec.version_timeout_s, exited)
+        t0, batches = time.monotonic(), len(tracker.batches)
+        unreachable_s = spec.swarm.ready_timeout_s  # as long as a learner may take to come up
+
+        def learned_or_unreachable() -> bool:
+            gone = tracker.gone_since is not None and time.monotonic() - tracker.gone_since > unreachable_s
+            if gone:  # a plan that keeps the learner away longer (a long freeze) ends here too
+                raise SwarmError(f"the learner was unreachable for {unreachable_s:.0f}s (its liveliness token "
+                                 f"gone) while the swarm waited for it to learn from episodes "
+                                 f"{learned}..{learned + size - 1}")
+            return tracker.incarnation != inc or tracker.learner["episode"] >= learned + size
+
+        try:
+            await tracker.wait(learned_or_unreachable,
+                               f"the learner did not learn from episodes {learned}..{learned + size - 1}",
+                               spec.version_timeout_s, exited)
+        except SwarmError as err:  # why: what reached the learner of the batch, and when it last spoke
+            batch = run.accounts[-flown:] if flown else []
+            got = ", ".join(f"episode {a.episode}: {tracker.received_in(a.episode)} of {_sent(a)} received"
+                            for a in batch)
+            heard = time.monotonic() - tracker.heard_at
+            raise SwarmError(f"{err} ({got}; the learner's last report came {heard:.1f}s ago)") from None
+        run.sync_waits.append(_sync_wait(learned, size, time.monotonic() - t0, tracker.batches[batches:]))
         if tracker.incarnation != inc:  # a new incarnation: what it resumed at says what was lost
             run.reflown += max(0, learned + flown - tracker.learner["episode"])
+
+
+def _sync_wait(learned: int, size: int, waited_s: float, batches: list[dict[str, Any]]) -> dict[str, Any]:
+    """How long a sync batch waited for its version after its last episode, and why: the episodes
+    the learner closed short of a step (learner/assembly.py's reasons), with their steps masked."""
+    short = {str(e): why for b in batches for e, why in zip(b["episodes"], b["closed_by"]) if why != "complete"}
+    return {"episodes": [learned, learned + size - 1], "waited_s": round(waited_s, 3),
+            "masked": sum(b["masked"] for b in batches), "closed_short": short}
 
 
 async def _train_async(spec: TrainSpec, observer: SwarmObserver, processes: TrainingProcesses,
@@ -471,6 +585,9 @@ async def _train_async(spec: TrainSpec, observer: SwarmObserver, processes: Trai
         await _fly(observer, processes, fly, run, episode_seed(spec.seed, run.next_number), faults)
         if tracker.learner["episode"] > progress:
             progress, since = tracker.learner["episode"], time.monotonic()
+        elif tracker.gone_since is not None and time.monotonic() - tracker.gone_since > spec.swarm.ready_timeout_s:
+            raise SwarmError(f"the learner was unreachable for {spec.swarm.ready_timeout_s:.0f}s (its liveliness "
+                             f"token gone; at episode {progress}, {len(run.accounts)} flown)")
         elif time.monotonic() - since > spec.version_timeout_s:
             raise SwarmError(f"the learner learned from no episode in {spec.version_timeout_s:.0f}s of flying "
                              f"(at episode {progress}, {len(run.accounts)} flown; its counts: {tracker.learner})")
@@ -480,13 +597,29 @@ def _transitions(run: _Run, tracker: LearningTracker) -> dict[str, Any]:
     sent = {a.episode: _sent(a) for a in run.accounts}
     got = {e: tracker.received_in(e) for e in sent}
     lost = {e: sent[e] - got[e] for e in sent if sent[e] > got[e]}
+    beyond = {e: got[e] - sent[e] for e in sent if got[e] > sent[e]}
     return {"sent": sum(sent.values()), "received": sum(got.values()), "lost": sum(lost.values()),
             "lost_by_episode": {str(e): n for e, n in sorted(lost.items())},
             "lost_with_learner": tracker.lost_with_learner(),
+            # a drone killed mid-episode never reports what it sent, but what it sent may have arrived
+            "received_unreported": {str(e): n for e, n in sorted(beyond.items())},
+            "settled": run.settled,
             "counted": "sent: what the drones reported sending; received: what the learner reported "
                        "receiving (all its incarnations); lost: the difference, per episode (never reached "
                        "a learner); lost_with_learner: received by a killed incarnation, of episodes no "
                        "incarnation learned from (they died in its buffer)"}
+
+
+def _drone_timing(accounts: list[EpisodeAccount]) -> dict[str, Any]:
+    """The drones' seconds by phase (their reports' `timing`, agent/flight.py), per drone and
+    episode: the mean over every account, and the slowest drone's, averaged over the episodes."""
+    rows = [[f["timing"] for f in a.flown.values() if isinstance(f.get("timing"), dict)] for a in accounts]
+    rows = [r for r in rows if r]
+    keys = sorted({k for r in rows for t in r for k in t})
+    flat = [t for r in rows for t in r]
+    return {"mean_s": {k: float(np.mean([t.get(k, 0.0) for t in flat])) for k in keys},
+            "slowest_s": {k: float(np.mean([max(t.get(k, 0.0) for t in r) for r in rows])) for k in keys},
+            "accounts": len(flat)}
 
 
 def _report(spec: TrainSpec, run: _Run, learner: dict[str, Any], tracker: LearningTracker, wire,
@@ -517,7 +650,21 @@ def _report(spec: TrainSpec, run: _Run, learner: dict[str, Any], tracker: Learni
         "learner_restarts": list(learner_proc.restarts),
         "learner_incarnations": len(tracker.incarnations),
         "weights_latency": tracker.weights_latency(list(spec.swarm.agents)),
+        "drone_timing": _drone_timing(accounts),
         "missing": sum(len(m) for a in accounts for m in (a.world or {}).get("missing", {}).values()),
         "timeouts": timeouts,
         "faults": [r.to_json() for r in faults.records] if faults is not None else [],
+        "masks": tracker.mask_counts(),
+        "episodes_missing": _episodes_missing(accounts),
+        "sync_waits": run.sync_waits,
     }
+
+
+def _episodes_missing(accounts: list[EpisodeAccount]) -> list[dict[str, Any]]:
+    """The episodes some drone did not fly all of: per period, who and why (the world's list,
+    the orchestrator's reasons), and the drones whose account never came."""
+    return [{"episode": a.episode, "seed": a.seed,
+             "missing": {str(t): {str(d): why for d, why in sorted(m.items())} for t, m in sorted(a.missing.items())
+                         if m},
+             "unreported": {str(d): why for d, why in sorted(a.unreported.items())}}
+            for a in accounts if any(a.missing.values()) or a.unreported]

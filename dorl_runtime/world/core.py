@@ -6,6 +6,7 @@ for a swarm whose drones decide for themselves:
     start_episode(episode, seed) -> EpisodeStart   the public prior every drone starts from
     on_flight(drone, flight) -> Readings | str      a drone's own readings, or why it is refused
     depart(drone)                                   a drone left (its process or link is gone)
+    rejoin(drone, episode, t) -> (start, station) | str   the swarm took a drone back from period t
     close_period(reason) -> PeriodOutcome           the period's truth, drones that did not fly missing
     take_closed() -> [ClosedPeriod]                 periods closed since the last call (to report)
     summary() -> dict                               the episode's ground truth once it is done
@@ -16,8 +17,9 @@ A period closes by itself when every drone that can still fly has flown, or when
 so (its timeout), or when a flight of the next period arrives: the swarm has moved on, so
 whoever has not flown by then did not take off (a dead drone must not cost the survivors a
 period). Every drone of the episode can fly except those gone at its start or since (`depart`:
-the driver learns it from liveliness; a drone that comes back mid-episode flies from the next
-episode start). With every flight in, the outcome is `World.execute` of exactly the plans
+the driver learns it from liveliness). A drone that comes back mid-episode flies again once the
+swarm has taken it back (`rejoin`: from a period that is not closed yet; the swarm's own vote
+decides which, agent/flight.py), and until then is missing like any drone gone. With every flight in, the outcome is `World.execute` of exactly the plans
 the drones flew, in drone id order, so the metrics are bit-identical to the in-process world's.
 A drone flies once a period: the same flight asked again (its reply was late or lost) is
 answered again, any other second flight is refused.
@@ -95,6 +97,8 @@ class _Episode:
     closed_by: list[str] = field(default_factory=list)  # each closed period's reason
     flown: list[dict[int, Flight]] = field(default_factory=list)  # each closed period's flights
     departed: set[int] = field(default_factory=set)
+    back: dict[int, int] = field(default_factory=dict)  # a departed drone → the period it flies again from
+    rejoined: dict[int, int] = field(default_factory=dict)  # every rejoin of the episode: drone → period
 
 
 def seed_history(values: np.ndarray, start: int, lags: int = PREDICTION_LAGS) -> np.ndarray:
@@ -261,9 +265,43 @@ class WorldCore:
         if ep is None or ep.t >= self.cfg.periods or drone not in self.drones or drone in ep.departed:
             return False
         ep.departed.add(drone)
+        ep.back.pop(drone, None)
         self._entries.append((ep.episode, drone, None))
         self._close_if_complete()
         return True
+
+    def rejoin(self, drone: int, episode: int, t: int) -> tuple[EpisodeStart, int] | str:
+        """A drone the swarm took back flies again from period `t`: the episode's start and the
+        station it is at (what a real drone's own memory and GPS would give it), or a refusal
+        "label: detail". Until `t` it stays missing."""
+        ep = self._ep
+        if ep is None:
+            reason = "no-episode: no episode has started"
+        elif episode != ep.episode:
+            reason = f"other-episode: rejoin of episode {episode}, the world runs {ep.episode}"
+        elif drone not in self.drones:
+            reason = f"not-flying: drone {drone} is not one of this episode's {len(self.drones)} drones"
+        elif not ep.t <= t < self.cfg.periods:
+            reason = f"period-closed: rejoin at t={t}, the world is at t={ep.t} of {self.cfg.periods}"
+        else:
+            reason = None
+        if reason is not None:
+            self.refused[reason.split(":", 1)[0]] += 1
+            return reason
+        if drone in ep.departed:
+            ep.back[drone] = t
+            self._readmit()
+        ep.rejoined[drone] = t
+        self._entries.append((ep.episode, drone, ("rejoin", t)))
+        return ep.start, int(self.world.stations[drone])
+
+    def _readmit(self) -> None:
+        """Drones whose period to fly again from has come are no longer gone."""
+        ep = self._ep
+        for u, t in list(ep.back.items()):
+            if t <= ep.t:
+                ep.departed.discard(u)
+                del ep.back[u]
 
     def _close_if_complete(self) -> None:
         """Close the open period once every drone that can still fly has flown; with none left,
@@ -304,6 +342,7 @@ class WorldCore:
         ep.flown.append(ep.flights)
         ep.flights = {}
         ep.t += 1
+        self._readmit()
         self._snapshot_due = True
         return outcome
 
@@ -328,6 +367,7 @@ class WorldCore:
             "missing": {str(t): list(m) for t, m in enumerate(ep.missing) if m},
             "closed_by": list(ep.closed_by),
             "departed": sorted(ep.departed),
+            "rejoined": {str(u): t for u, t in sorted(ep.rejoined.items())},
             "station_energy_j": [float(x) for x in result.station_energy_j()],
             "battery_left": metrics["battery_left"],
             "trajectories": [trajectories(o) for o in ep.outcomes],
@@ -357,6 +397,8 @@ class WorldCore:
             "episode": ep.episode, "seed": ep.seed, "start": ep.start.start, "t": ep.t,
             "closed": [{"reason": r, "flights": _flights_to_json(f)} for r, f in zip(ep.closed_by, ep.flown)],
             "open": _flights_to_json(ep.flights), "departed": sorted(ep.departed),
+            "back": {str(u): t for u, t in sorted(ep.back.items())},
+            "rejoined": {str(u): t for u, t in sorted(ep.rejoined.items())},
             "repeated": ep.repeated, "refused": dict(self.refused),
         }
 
@@ -393,11 +435,20 @@ class WorldCore:
             self.close_period(str(period["reason"]))
         ep.flights = _flights_from_json(snapshot["open"])
         ep.departed = {int(u) for u in snapshot["departed"]}
+        ep.back = {int(u): int(t) for u, t in snapshot.get("back", {}).items()}
+        ep.rejoined = {int(u): int(t) for u, t in snapshot.get("rejoined", {}).items()}
         for entry in entries:
             if entry.get("episode") != episode:
                 continue  # left over from an episode the snapshot has moved past
             if "departed" in entry:
                 ep.departed.add(int(entry["departed"]))
+                ep.back.pop(int(entry["departed"]), None)
+            elif "rejoin" in entry:
+                u = int(entry["rejoin"])
+                ep.rejoined[u] = int(entry["t"])
+                if u in ep.departed:
+                    ep.back[u] = int(entry["t"])
+                    self._readmit()
             elif entry.get("t") == ep.t and int(entry["drone"]) not in ep.flights:
                 ep.flights[int(entry["drone"])] = flight_from_json(entry["flight"])
         for flights in [*ep.flown, ep.flights]:  # each drone's last flight, to answer it again
@@ -436,9 +487,11 @@ def flight_from_json(obj: dict) -> Flight:
                   np.asarray(obj["ones"], dtype=np.int32), np.asarray(obj["visits"], dtype=np.int64))
 
 
-def _entry_to_json(episode: int, drone: int, flight: Flight | None) -> dict:
+def _entry_to_json(episode: int, drone: int, flight: Flight | tuple | None) -> dict:
     if flight is None:
         return {"episode": episode, "departed": drone}
+    if isinstance(flight, tuple):  # ("rejoin", t)
+        return {"episode": episode, "rejoin": drone, "t": flight[1]}
     return {"episode": episode, "t": flight.t, "drone": drone, "flight": flight_to_json(flight)}
 
 

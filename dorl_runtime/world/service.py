@@ -42,13 +42,15 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from dorl_runtime.agent.bridges import liveliness_bridge, query_bridge, sample_bridge
+from dorl_runtime.agent.bridges import ByteBudget, liveliness_bridge, query_bridge, sample_bridge
 from dorl_runtime.agent.commands import CTL_SENDER
 from dorl_runtime.agent.envelope import MAX_PAYLOAD, Envelope, EnvelopeRejected, Kind, open_envelope, pack_map
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.membership import Membership
 from dorl_runtime.agent.process import ZenohDriver
-from dorl_runtime.agent.world_protocol import WORLD_SENDER, Flight, Readings, WorldCommand, refusal_body
+from dorl_runtime.agent.world_protocol import (
+    WORLD_SENDER, Readings, Rejoin, Whereabouts, WorldCommand, refusal_body, sense_request,
+)
 from dorl_runtime.agent.zconf import ZenohOptions, open_session
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.world import WorldError
@@ -136,9 +138,11 @@ class WorldService:
             return
         self._on_episode(cmd, nbytes)
 
-    def on_sense(self, payload: bytes) -> bytes:
-        """A query on world/sense: the reply payload (readings or a refusal); never raises for
-        anything the querier sent."""
+    def on_sense(self, payload: bytes, key: str | None = None) -> bytes:
+        """A query on world/sense/<drone> (`key`, as the driver got it): the reply payload (readings
+        or a refusal); never raises for anything the querier sent. The flight counts as drone k's
+        only on k's own key (the router lets only k's user query there, agent/roles.py) and in
+        k's current lifetime."""
         self.meter.count(self.meter.received, "sense", len(payload))
         try:
             env = open_envelope(payload, self.keys.swarm)
@@ -146,10 +150,17 @@ class WorldService:
                 raise EnvelopeRejected("bad-kind", f"{env.kind.name} on world/sense")
             if not env.sender.isdigit() or int(env.sender) >= MAX_DRONE_ID:
                 raise EnvelopeRejected("bad-sender", f"{env.sender[:20]!r} is not a drone id")
-            flight = Flight.from_body(env.body)
+            if key is not None and Keys.last_chunk(key) != env.sender:
+                raise EnvelopeRejected("sender-mismatch", f"drone {env.sender[:20]} on {key[-40:]}")
+            known = self.alive.incarnation(env.sender)
+            if known is not None and env.incarnation < known:
+                raise EnvelopeRejected("stale-incarnation", f"drone {env.sender} incarnation {env.incarnation} < {known}")
+            flight = sense_request(env.body)
         except EnvelopeRejected as rej:
             self.reject(rej.reason, rej.detail)
             return self._reply(-1, -1, refusal_body(-1, -1, f"{rej.reason}: {rej.detail}"))
+        if isinstance(flight, Rejoin):
+            return self._rejoin(int(env.sender), flight)
         got = self.core.on_flight(int(env.sender), flight)
         # the reply first: the last flight's reply belongs to the episode the report then meters
         if isinstance(got, Readings):
@@ -158,6 +169,16 @@ class WorldService:
             reply = self._reply(flight.episode, flight.t, refusal_body(flight.episode, flight.t, got))
         self._after_flights()
         return reply
+
+    def _rejoin(self, drone: int, req: Rejoin) -> bytes:
+        got = self.core.rejoin(drone, req.episode, req.t)
+        if isinstance(got, str):
+            self.log.warning("rejoin refused", drone=drone, episode=req.episode, t=req.t, reason=got)
+            return self._reply(req.episode, req.t, refusal_body(req.episode, req.t, got))
+        start, station = got
+        self.log.info("drone rejoins", drone=drone, episode=req.episode, t=req.t, station=station)
+        self._persist()
+        return self._reply(req.episode, req.t, Whereabouts(req.episode, req.t, station, start).to_body())
 
     def on_liveliness(self, key: str, deleted: bool) -> None:
         """A drone's token came or went (`alive/<id>/<incarnation>`); a drone that leaves flies no
@@ -345,6 +366,7 @@ async def run_world(opts: WorldOptions) -> int:
     incarnation = opts.incarnation or time.time_ns() // 1000
     loop = asyncio.get_running_loop()
     queue: asyncio.Queue = asyncio.Queue()
+    budget = ByteBudget()  # flights and commands waiting for the loop, bounded in bytes
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, queue.put_nowait, _STOP)
 
@@ -358,17 +380,17 @@ async def run_world(opts: WorldOptions) -> int:
         try:
             if resumed:
                 service.resumed()
-            declared.append(session.declare_subscriber(keys.world_ctl, sample_bridge(loop, queue, "ctl")))
+            declared.append(session.declare_subscriber(keys.world_ctl, sample_bridge(loop, queue, "ctl", budget)))
             # before the queryable: a drone's flight is answered only once its departure would be seen
             declared.append(session.liveliness().declare_subscriber(
                 keys.alive_all, liveliness_bridge(loop, queue), history=True))
-            declared.append(session.declare_queryable(keys.world_sense, query_bridge(loop, queue, "sense")))
+            declared.append(session.declare_queryable(keys.world_sense_all, query_bridge(loop, queue, "sense", budget)))
             # The token last, after the queryable exists: whoever sees the world alive can fly.
             declared.append(session.liveliness().declare_token(keys.world_alive(incarnation)))
             log.info("world up", incarnation=incarnation, drones=opts.cfg.drones, periods=opts.cfg.periods,
                      split=opts.cfg.split, cells=core.world.N, slots=core.world.S)
             async with asyncio.TaskGroup() as tg:
-                tg.create_task(_serve(service, keys, queue, log))
+                tg.create_task(_serve(service, keys, queue, log, budget))
         finally:
             driver.cancel_all()
             _drop_waiting_queries(queue)
@@ -381,12 +403,17 @@ async def run_world(opts: WorldOptions) -> int:
     return 0
 
 
-async def _serve(service: WorldService, keys: Keys, queue: asyncio.Queue, log) -> None:
+async def _serve(service: WorldService, keys: Keys, queue: asyncio.Queue, log,
+                 budget: ByteBudget | None = None) -> None:
     while not service.stop_requested:
         item = await queue.get()
         if item is _STOP:
             return
         kind = item[0]
+        if budget is not None and kind in ("sense", "ctl"):
+            budget.release(len(item[1] if kind == "sense" else item[2]))
+            if dropped := budget.take_dropped():
+                service.rejected["inbox-full"] += dropped
         if kind == "sense":
             _answer(service, keys, item[1], item[2], log)
             continue
@@ -406,12 +433,12 @@ def _answer(service: WorldService, keys: Keys, payload: bytes, query, log) -> No
     """Reply to one query and finalize it, whatever happens while handling it."""
     with query:
         try:
-            reply = service.on_sense(payload)
+            reply = service.on_sense(payload, str(query.key_expr))
         except Exception:  # our own bug on one flight: the drone still gets an answer
             log.exception("internal error while answering a flight")
             reply = service.internal_error_reply()
         try:
-            query.reply(keys.world_sense, reply)
+            query.reply(query.key_expr, reply)
         except zenoh.ZError as err:  # the querier is gone (timed out, or left): nothing to answer
             service.reject("reply-failed", str(err))
 
