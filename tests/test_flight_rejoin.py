@@ -4,8 +4,9 @@ begins, past its lease, and thawed (SIGCONT) as period 2 begins, while the survi
 episode 0.
 
 The survivors narrow each episode's runs to the drones alive at its start, less every departure
-since, so the thawed drone's token coming back puts it into none of their runs; it finds itself
-behind, abandons episode 0 and flies again from episode 1's start (agent/flight.py).
+since, so the thawed drone's token coming back puts it into none of their runs by itself; the
+thaw lands at the last period, where no vote takes anyone back (agent/flight.py), so it finds
+itself behind, abandons episode 0 and flies again from episode 1's start.
 """
 
 from __future__ import annotations

@@ -35,7 +35,14 @@ def test_fly_equals_evaluate(method):
     else:
         assert comm["epos"]["messages"] > comm["observation"]["messages"], "40 EPOS iterations against one round"
     assert comm["transitions"]["messages"] == 0 and comm["weights"]["messages"] == 0
-    assert got["communication"]["wire_bytes"]["total"] > 0
+    wire = got["communication"]["wire_bytes"]
+    assert wire["total"] > 0
+    # every TCP link to the router is named by the process that holds it; the world's carries its
+    # messages once each (an episode start is fanned out to the drones by the router)
+    links = wire["by_link"]
+    assert set(links) == {"drones", "world"}, links
+    assert sum(row["total"] for row in links.values()) == wire["total"]
+    assert 0 < links["world"]["total"] < links["drones"]["total"]
     assert got["timeouts"] == {}
     assert all(not any(e["missing"].values()) for e in got["episodes"])
 

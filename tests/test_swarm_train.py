@@ -54,6 +54,10 @@ def test_sync_swarm_training_learns_what_dorl_train_learns(tmp_path):
     assert comm["transitions"]["messages"] == 4 * 3 * 2, "one transition per drone and period"
     assert comm["weights"]["messages"] == 3 * 2, "versions 0 and 1 to each of 3 drones (2 arrives after the last episode)"
     assert comm["epos"]["messages"] > 0 and comm["observation"]["messages"] > 0 and comm["world"]["messages"] > 0
+    links = report["communication"]["wire_bytes"]["by_link"]
+    assert set(links) == {"drones", "world", "learner"} and all(row["total"] > 0 for row in links.values())
+    # the learner's link carries the transitions in and the weights out (framing on top)
+    assert links["learner"]["to_router"] >= comm["transitions"]["app_bytes"]
     assert report["learner"] == {"refused": {}, "stale": 0, "masked": 0, "episodes_empty": 0}
     assert report["timeouts"] == {} and report["missing"] == 0
     assert report["episodes_per_s"] > 0

@@ -46,7 +46,9 @@ rejoins at the next period the whole swarm agrees on, with no coordinator:
 The world learns of the rejoin before any of that period's flights: they follow the period's
 selection run, which cannot end without the joiner. Greedy drones have no selection run to
 order it by, so they take nobody back: a greedy drone back mid-episode flies again from the next
-episode start. A round that times out admits nobody; the vote is held again next period.
+episode start. Nor do the drones of a training swarm (`take_back`): the learner replays each
+drone's recurrent policy from its episode's first step, which a drone taken back did not act
+from. A round that times out admits nobody; the vote is held again next period.
 
 Communication is counted by kind — `epos` (the selection runs), `observation` (the observation
 rounds), `world` (the episode start received, the flights sent and readings received), and for
@@ -169,9 +171,13 @@ OnEpisode = Callable[[EpisodeStart, "EpisodeLog"], None]  # before the brain res
 class FlightLoop:
     def __init__(self, brain: DroneBrain, rt: AgentRuntime, sense: Sense,
                  timeouts: FlightTimeouts = FlightTimeouts(), on_period: OnPeriod | None = None,
-                 on_episode: OnEpisode | None = None) -> None:
+                 on_episode: OnEpisode | None = None, take_back: bool = True) -> None:
+        """`take_back`: vote to take drones back mid-episode (every drone of a swarm alike; a
+        learning swarm does not: the learner replays each drone's recurrent policy from its
+        episode's first step, which a drone taken back did not act from)."""
         self.brain, self.rt, self._sense, self.timeouts = brain, rt, sense, timeouts
         self.on_period, self.on_episode = on_period, on_episode
+        self.take_back = take_back and brain.method != "greedy"
         self.episodes: asyncio.Queue[EpisodeStart | Welcome] = asyncio.Queue(maxsize=4)
         self._welcomed: tuple[int, int] | None = None  # (episode, t) of the last welcome taken
         self._waiting: dict[int, asyncio.Future] = {}
@@ -388,7 +394,7 @@ class FlightLoop:
         if got is not None:
             totals = got[1]
             members = self.rt.state.view.members
-            if brain.method != "greedy" and t + 1 < brain.episode.periods:
+            if self.take_back and t + 1 < brain.episode.periods:
                 admitted = brain.admitted(totals, members)
         else:
             totals = own.vector(0)
@@ -403,7 +409,7 @@ class FlightLoop:
         """The drones of the episode this one sees alive but flies without: its votes. Greedy
         drones take nobody back (see the module's docstring)."""
         brain, rt = self.brain, self.rt
-        if brain.method == "greedy" or rt.eligible is None:
+        if not self.take_back or rt.eligible is None:
             return []
         alive = {int(m) for m in rt.membership.members if m.isdigit()}
         return sorted((alive & set(brain.episode.drones)) - rt.eligible - {brain.id})

@@ -130,7 +130,7 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: Dr
         if brain is not None:
             flight = FlightLoop(brain, rt, _sense_via(session, keys.world_sense(rt.name), opts.flight.sense_s), opts.flight,
                                 on_period=learning.on_period if learning else None,
-                                on_episode=learning.on_episode if learning else None)
+                                on_episode=learning.on_episode if learning else None, take_back=learning is None)
         try:
             if learning is not None:  # weights first: a drone that others see alive can fly
                 declared.append(session.declare_subscriber(keys.learn_weights, sample_bridge(loop, queue, "weights", budget)))

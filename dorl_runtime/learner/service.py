@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import asyncio
 import signal
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -63,7 +62,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from dorl_runtime.agent.bridges import query_bridge
+from dorl_runtime.agent.bridges import ByteBudget, query_bridge, sample_bridge
 from dorl_runtime.agent.envelope import Envelope, EnvelopeRejected, Kind, open_envelope, pack_map, unpack_map
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.learning_protocol import LEARNER_SENDER, Transition, Weights
@@ -400,38 +399,6 @@ class LearnerOptions:
     incarnation: int = 0  # 0: from the clock at start, so a restarted learner is always newer
 
 
-class _Inbox:
-    """The loop's queue of samples, bounded in bytes: Zenoh's threads put (the callback copies the
-    payload and counts it, nothing more), the loop takes. Beyond `max_bytes` waiting, a sample is
-    dropped and counted ("queue-full"): a flood must not grow the learner without bound while an
-    update holds its cores."""
-
-    def __init__(self, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, max_bytes: int) -> None:
-        self.loop, self.queue, self.max_bytes = loop, queue, max_bytes
-        self.waiting = 0
-        self.dropped = 0
-        self._lock = threading.Lock()
-
-    def bridge(self, channel: str):
-        def callback(sample) -> None:
-            payload = bytes(sample.payload.to_bytes())
-            with self._lock:
-                if self.waiting + len(payload) > self.max_bytes:
-                    self.dropped += 1
-                    return
-                self.waiting += len(payload)
-            try:
-                self.loop.call_soon_threadsafe(self.queue.put_nowait, (channel, str(sample.key_expr), payload))
-            except RuntimeError:  # the loop is closed: the service is shutting down
-                pass
-
-        return callback
-
-    def taken(self, payload: bytes) -> None:
-        with self._lock:
-            self.waiting -= len(payload)
-
-
 async def run_learner(opts: LearnerOptions) -> int:
     log = get_logger("dorl.learner").bind(swarm=opts.swarm)
     keys = Keys(opts.swarm)
@@ -440,7 +407,7 @@ async def run_learner(opts: LearnerOptions) -> int:
     incarnation = opts.incarnation or time.time_ns() // 1000
     loop = asyncio.get_running_loop()
     queue: asyncio.Queue = asyncio.Queue()
-    inbox = _Inbox(loop, queue, INBOX_BYTES)
+    inbox = ByteBudget(INBOX_BYTES)
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, queue.put_nowait, _STOP)
     try:
@@ -454,9 +421,9 @@ async def run_learner(opts: LearnerOptions) -> int:
                                      opts.close_after_s, opts.world_metrics)
             declared = []
             try:
-                declared.append(session.declare_subscriber(keys.learn_transition_all, inbox.bridge("transition")))
+                declared.append(session.declare_subscriber(keys.learn_transition_all, sample_bridge(loop, queue, "transition", inbox)))
                 if opts.world_metrics:
-                    declared.append(session.declare_subscriber(keys.world_report, inbox.bridge("world")))
+                    declared.append(session.declare_subscriber(keys.world_report, sample_bridge(loop, queue, "world", inbox)))
                 # The queryable before the first publication and its report: whoever hears of a
                 # version must find it there (queries wait in the loop's queue until it serves).
                 declared.append(session.declare_queryable(keys.learn_latest, query_bridge(loop, queue, "latest")))
@@ -479,7 +446,7 @@ async def run_learner(opts: LearnerOptions) -> int:
     return 0
 
 
-async def _serve(service: LearnerService, keys: Keys, queue: asyncio.Queue, inbox: _Inbox, loop, log) -> None:
+async def _serve(service: LearnerService, keys: Keys, queue: asyncio.Queue, inbox: ByteBudget, loop, log) -> None:
     running: asyncio.Future | None = None
     tick = loop.call_later(TICK_S, queue.put_nowait, ("tick", "", b""))
     try:
@@ -489,9 +456,9 @@ async def _serve(service: LearnerService, keys: Keys, queue: asyncio.Queue, inbo
                 break
             kind = item[0]
             if kind in ("transition", "world"):
-                inbox.taken(item[2])
-                if inbox.dropped:
-                    service.rejected["queue-full"] = inbox.dropped
+                inbox.release(len(item[2]))
+                if dropped := inbox.take_dropped():
+                    service.rejected["queue-full"] += dropped
             try:
                 if kind == "transition":
                     service.on_transition(item[1], item[2], time.monotonic())

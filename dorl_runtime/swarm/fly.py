@@ -224,6 +224,11 @@ def _communication(accounts: list[EpisodeAccount], wire: dict[str, Any] | None) 
     }
     if wire is not None:
         out["wire_bytes"] = wire
+        if "by_link" in wire:
+            out["wire_by_link_counted"] = (
+                "bytes on each process's own link to the router, both ways (TCP: Zenoh's framing, keep-alives "
+                "and liveliness, not TCP/IP headers; veth: whole frames): the world's link carries world "
+                "messages only, the learner's transitions and weights only, the drones' links every kind")
     return out
 
 

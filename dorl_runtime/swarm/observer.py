@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import zenoh
 
+from dorl_runtime.agent.bridges import ByteBudget
 from dorl_runtime.agent.commands import CTL_SENDER
 from dorl_runtime.agent.envelope import Envelope, EnvelopeRejected, Kind, open_envelope, pack_map, unpack_map
 from dorl_runtime.agent.keys import Keys
@@ -52,6 +53,7 @@ class SwarmObserver:
         # agent → the newest incarnation it reported from: an older lifetime's report is a replay
         self.incarnations: dict[int, int] = {}
         self.refused: Counter = Counter()  # reports refused, by reason
+        self._budget = ByteBudget()  # reports waiting for the loop, bounded in bytes
         self._samples: asyncio.Queue = asyncio.Queue()
         self._listeners: list[asyncio.Queue] = []
         self._subs: list = []
@@ -65,8 +67,11 @@ class SwarmObserver:
         loop = asyncio.get_running_loop()
 
         def on_report(sample) -> None:
+            payload = bytes(sample.payload.to_bytes())
+            if not self._budget.admit(len(payload)):  # a flood of reports must not grow the orchestrator
+                return
             try:
-                loop.call_soon_threadsafe(self._samples.put_nowait, (str(sample.key_expr), bytes(sample.payload.to_bytes())))
+                loop.call_soon_threadsafe(self._samples.put_nowait, (str(sample.key_expr), payload))
             except RuntimeError:
                 pass
 
@@ -88,6 +93,9 @@ class SwarmObserver:
     async def _pump_reports(self) -> None:
         while True:
             key, payload = await self._samples.get()
+            self._budget.release(len(payload))
+            if dropped := self._budget.take_dropped():
+                self.refused["inbox-full"] += dropped
             try:
                 env = open_envelope(payload, self.keys.swarm)
                 if env.kind is not Kind.REPORT:

@@ -270,10 +270,22 @@ class SwarmProcesses:
         return [c.name for c in self.children.all() if not c.alive()]
 
     def wire_meter(self) -> LinkMeter | TcpMeter:
-        """What measures the bytes that cross the network during one run."""
+        """What measures the bytes that cross the network during one run, by link as well."""
         if self.topology is not None:
-            return LinkMeter(self.topology.link_bytes)
-        return TcpMeter(self.port)
+            return LinkMeter(self.topology.link_bytes, self.link_label)
+        return TcpMeter(self.port, classify=self.process_link)
+
+    def link_label(self, link: int) -> str:
+        """Whose veth link a link id is: the agents' (a training swarm's learner has one too)."""
+        return "drones" if self.spec.dataset is None else "agents"
+
+    def process_link(self, pid: int) -> str | None:
+        """Whose link a client process's socket is: the drones', the world's, the learner's."""
+        for child in self.children.all():
+            if child.pid == pid:
+                name = child.name
+                return name if name in ("world", "learner") else ("drones" if self.spec.dataset is None else "agents")
+        return None
 
     # --- stop -----------------------------------------------------------------------------------
 

@@ -166,6 +166,9 @@ class TrainingProcesses(SwarmProcesses):
     def learner(self) -> Child | None:
         return self.children.get("learner")
 
+    def link_label(self, link: int) -> str:
+        return "learner" if link == self.learner_link_id else "drones"
+
 
 class LearningTracker:
     """Which weights version the learner published last and which one every drone holds, from

@@ -10,6 +10,9 @@ Two sources, both without touching the traffic:
 
 A socket disappears when its agent dies, so `TcpMeter` polls and keeps the last value it saw of
 every socket: the run's total is the sum of (last − first) over all sockets that ever existed.
+Given a way to name a process (`classify`), it also tells whose link each socket is — the
+client's side of the connection (`ss -tnpH`, `dport`) says which process holds it — and sums
+the bytes by link: the drones', the world's, the learner's.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from dataclasses import dataclass, field
 
 _PEER = re.compile(r"^\s*\d+\s+\d+\s+(\S+)\s+(\S+)")
 _COUNTER = re.compile(r"\b(bytes_acked|bytes_received):(\d+)")
+_PID = re.compile(r"\bpid=(\d+)")
 
 
 def parse_ss(text: str) -> dict[str, tuple[int, int]]:
@@ -51,23 +55,65 @@ def tcp_sockets(port: int, netns: str | None = None) -> dict[str, tuple[int, int
     return parse_ss(res.stdout) if res.returncode == 0 else {}
 
 
+def parse_owners(text: str) -> dict[str, int]:
+    """{local address: pid} from `ss -tnpH` output (the process that holds each socket)."""
+    out = {}
+    for line in text.splitlines():
+        m, pid = _PEER.match(line), _PID.search(line)
+        if m and pid:
+            out[m.group(1)] = int(pid.group(1))
+    return out
+
+
+def tcp_owners(port: int, netns: str | None = None) -> dict[str, int]:
+    """{client address: pid} of the connections to a local port, from the clients' side."""
+    res = subprocess.run(
+        _in_ns(["ss", "-tnpH", "state", "established", f"( dport = :{port} )"], netns),
+        capture_output=True, text=True, timeout=10,
+    )
+    return parse_owners(res.stdout) if res.returncode == 0 else {}
+
+
 @dataclass
 class TcpMeter:
-    """Polls the router's sockets; `total()` is (bytes to agents, bytes from agents)."""
+    """Polls the router's sockets; `total()` is (bytes to agents, bytes from agents).
+    `classify(pid)`: the link a client process's socket counts for ("drones", "world", ...)."""
 
     port: int
     netns: str | None = None
+    classify: Callable[[int], str | None] | None = None
     first: dict[str, tuple[int, int]] = field(default_factory=dict)
     last: dict[str, tuple[int, int]] = field(default_factory=dict)
+    links: dict[str, str] = field(default_factory=dict)  # peer address → whose link
 
     def start(self) -> None:
         self.first = tcp_sockets(self.port, self.netns)
         self.last = dict(self.first)
+        self._name_links()
 
     def poll(self) -> None:
         for peer, value in tcp_sockets(self.port, self.netns).items():
             self.first.setdefault(peer, (0, 0))  # a socket born during the run starts at 0
             self.last[peer] = value
+        self._name_links()
+
+    def _name_links(self) -> None:
+        if self.classify is None:
+            return
+        for peer, pid in tcp_owners(self.port, self.netns).items():
+            if peer not in self.links and (label := self.classify(pid)) is not None:
+                self.links[peer] = label
+
+    def by_link(self) -> dict[str, dict[str, int]]:
+        out: dict[str, dict[str, int]] = {}
+        for peer in self.last:
+            row = out.setdefault(self.links.get(peer, "other"), {"router_to": 0, "to_router": 0, "total": 0})
+            sent = self.last[peer][0] - self.first.get(peer, (0, 0))[0]
+            recv = self.last[peer][1] - self.first.get(peer, (0, 0))[1]
+            row["router_to"] += sent
+            row["to_router"] += recv
+            row["total"] += sent + recv
+        return out
 
     def total(self) -> tuple[int, int]:
         sent = sum(self.last[p][0] - self.first.get(p, (0, 0))[0] for p in self.last)
@@ -78,7 +124,10 @@ class TcpMeter:
         """A run's `RunReport.wire_bytes`, after one last poll."""
         self.poll()
         sent, recv = self.total()
-        return {"source": "tcp", "router_to_agents": sent, "agents_to_router": recv, "total": sent + recv}
+        out = {"source": "tcp", "router_to_agents": sent, "agents_to_router": recv, "total": sent + recv}
+        if self.classify is not None:
+            out["by_link"] = self.by_link()
+        return out
 
 
 @dataclass
@@ -87,6 +136,7 @@ class LinkMeter:
     {agent: (bytes router → agent, bytes agent → router)}, as `netns.Topology.link_bytes`."""
 
     link_bytes: Callable[[], dict[int, tuple[int, int]]]
+    label: Callable[[int], str] | None = None  # whose link a link id is ("drones", "learner")
     first: dict[int, tuple[int, int]] = field(default_factory=dict)
 
     def start(self) -> None:
@@ -99,7 +149,17 @@ class LinkMeter:
         last = self.link_bytes()
         tx = sum(last[a][0] - self.first.get(a, (0, 0))[0] for a in last)
         rx = sum(last[a][1] - self.first.get(a, (0, 0))[1] for a in last)
-        return {"source": "veth", "router_to_agents": tx, "agents_to_router": rx, "total": tx + rx}
+        out = {"source": "veth", "router_to_agents": tx, "agents_to_router": rx, "total": tx + rx}
+        if self.label is not None:
+            by: dict[str, dict[str, int]] = {}
+            for a in last:
+                row = by.setdefault(self.label(a), {"router_to": 0, "to_router": 0, "total": 0})
+                sent, recv = last[a][0] - self.first.get(a, (0, 0))[0], last[a][1] - self.first.get(a, (0, 0))[1]
+                row["router_to"] += sent
+                row["to_router"] += recv
+                row["total"] += sent + recv
+            out["by_link"] = by
+        return out
 
 
 def iface_bytes(names: list[str], netns: str | None = None) -> dict[str, tuple[int, int]]:
