@@ -70,6 +70,24 @@ def test_a_drone_thawed_mid_episode_stalls_nobody_and_flies_the_next_episode_as_
     assert second["metrics"] == seed_metrics("epos", second["seed"])
 
 
+def test_a_drone_thawed_with_periods_left_is_taken_back_at_a_period_of_the_same_episode(tmp_path):
+    # GIVEN drone 1 frozen past its 1 s lease at period 1 of an 8-period episode, thawed at period 2
+    path = tmp_path / "plan.toml"
+    path.write_text(PLAN)
+    proc = dorl("swarm", "fly", "--agents", str(DRONES), "--method", "epos", "--periods", "8",
+                "--seeds", "2", "--lease-ms", "1000", "--faults", str(path), "--json", timeout=280)
+    report = json.loads(proc.stdout)
+    first, second = report["episodes"]
+    # THEN the survivors voted it back in an observation round and it flew the rest of episode 0
+    # with them: missing only between its freeze and the period it was taken back at, no timeout
+    [(drone, back)] = first["rejoined"].items()
+    assert drone == "1" and 3 <= back <= 7, first
+    assert sorted(first["missing"], key=int) == [str(t) for t in range(1, back)]
+    assert first["closed_by"][back:] == ["all-flew"] * (8 - back)
+    assert first["accounts"] == list(range(DRONES)) and report["timeouts"] == {}, report["timeouts"]
+    assert second["missing"] == {} and second["rejoined"] == {}
+
+
 # --- rejoining at a period: the drone's side, sans I/O ---------------------------------------------
 
 
