@@ -232,3 +232,16 @@ def test_hostile_payloads_change_nothing(swarm, dataset):
     assert rejected > 0, report.rejected
     assert {"not-msgpack", "wrong-swarm"} <= set(report.rejected) | set(after.rejected)
     assert report.survivors == after.survivors == list(range(AGENTS))
+
+
+def test_a_run_every_agent_refuses_as_stale_ends_at_once_and_says_why(swarm, dataset):
+    sw, loop = swarm
+    loop.run_until_complete(sw.run())  # every agent is past run 0 now
+    # WHEN run 0 is commanded again
+    report = loop.run_until_complete(sw.run(0))
+    # THEN every agent said it refused it (not a time-out), and the report counts and names it
+    assert not report.completed
+    assert report.stop_reason.startswith("refused by every member: stale-run"), report.stop_reason
+    assert report.rejected.get("stale-run", 0) >= AGENTS, report.rejected
+    # AND the swarm runs the next free run as before
+    assert loop.run_until_complete(sw.run(loop.run_until_complete(sw.next_free_run()))).completed

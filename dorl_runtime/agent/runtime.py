@@ -306,10 +306,15 @@ class AgentRuntime:
             self._report_view()
         elif cmd == "run":
             command = RunCommand.from_map(body)
-            if command.mode == "all-to-all":
-                self.start_all_to_all(command.run, command.epos)
-            else:
-                self.start_run(command.run, command.epos, all_sparse=command.all_sparse, warm=command.warm)
+            try:
+                if command.mode == "all-to-all":
+                    self.start_all_to_all(command.run, command.epos)
+                else:
+                    self.start_run(command.run, command.epos, all_sparse=command.all_sparse, warm=command.warm)
+            except EnvelopeRejected as rej:
+                if rej.reason == "stale-run":  # said at once: the orchestrator need not wait out its timeout
+                    self.report({"ev": "refused", "run": command.run, "reason": rej.reason, "detail": rej.detail})
+                raise
         else:
             raise EnvelopeRejected("bad-body", f"unknown command {cmd[:20]!r}")
 

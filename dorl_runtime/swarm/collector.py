@@ -45,6 +45,7 @@ class RunCollector:
         self.order: list[dict] = []  # the root's `iteration` reports, as they came
         self.root_members: list[int] | None = None  # the final view, from the root's `done`
         self.isolated: set[int] = set()  # members that stopped without a majority
+        self.refused: dict[int, str] = {}  # members that refused the run command, and why
         self.start_views: dict[int, int] = {}  # agent → members in the view it started with
         self.stop_reason = ""
         self.alive: Callable[[], list[int]] | None = None  # processes alive now (local swarms)
@@ -109,6 +110,10 @@ class RunCollector:
                 return True
             if self._lost_majority():
                 return False
+            if self.refused and set(self.members) <= set(self.refused):
+                self.stop_reason = (f"refused by every member: {', '.join(sorted(set(self.refused.values())))}")
+                log.warning("run refused", run=self.command.run, agents=sorted(self.refused))
+                return False
             left = deadline - time.monotonic()
             if left <= 0:
                 self.stop_reason = (f"timed out after {self.timeout_s:g} s with {len(self.done)} of "
@@ -145,6 +150,8 @@ class RunCollector:
                 self.start_views[ev["agent"]] = ev["members"]
         elif kind == "isolated":
             self.isolated.add(ev["agent"])
+        elif kind == "refused":
+            self.refused[ev["agent"]] = f"{ev.get('reason')} ({str(ev.get('detail', ''))[:60]})"
         elif kind == "iteration":
             self.order.append(ev)
             self.faults.on_iteration(ev["iteration"])
