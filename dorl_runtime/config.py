@@ -60,6 +60,19 @@ class PlanConfig(_Section):
     reserve: float = Field(
         0.25, ge=0, lt=1, description="Battery fraction a plan must leave unused (never spent)."
     )
+    budget_floor: float = Field(
+        0.0, ge=0, lt=1,
+        description="Least battery fraction a plan's energy budget is drawn from (uniformly up to "
+        "1 − reserve); 0: from the cheapest trip, the original rule. 0.60 leaves the planners "
+        "about 30 % of the battery, the paper's band (issue 10; docs/results.md, calibration).",
+    )
+
+    @model_validator(mode="after")
+    def _floor_below_cap(self) -> "PlanConfig":
+        if self.budget_floor > 1.0 - self.reserve:
+            raise ValueError(f"plans.budget_floor={self.budget_floor} is above 1 − plans.reserve = "
+                             f"{1.0 - self.reserve:g}: no budget could be drawn")
+        return self
 
 
 class RewardConfig(_Section):

@@ -135,3 +135,24 @@ def test_random_destinations_for_the_epos_baseline():
         dist = sum(g.cell_distance[a, b] for a, b in zip(route, route[1:]))
         assert book.flight_s[p] == pytest.approx(dist / pm.speed_mps)
     assert book.airtime_min.max() <= cfg.timeslots
+
+
+def test_a_budget_floor_raises_every_plan_to_it_and_changes_nothing_else():
+    # GIVEN the same drones and seed with the original rule and with budgets from 60 % up
+    base = ScenarioConfig(drones=9, plans={"per_group": 32})
+    floored = ScenarioConfig(drones=9, plans={"per_group": 32, "budget_floor": 0.6})
+    stations = np.arange(9) % base.stations
+    a = PlanGenerator(base).generate(stations, np.random.default_rng(7))
+    b = PlanGenerator(floored).generate(stations, np.random.default_rng(7))
+    # THEN the routes are the same, every floored plan spends at least the floor (a whole
+    # minute below it at most: airtime is counted in minutes) and never more than the cap
+    assert np.array_equal(a.visits, b.visits) and np.array_equal(a.dest, b.dest)
+    pm = PowerModel.from_config(base.energy)
+    minute = 60.0 * pm.hover_w / pm.battery_j
+    assert (b.cost >= 0.6 - minute).all() and (b.cost <= 1 - base.plans.reserve + 1e-12).all()
+    assert (b.cost >= a.cost - 1e-12).all() and b.cost.mean() > a.cost.mean()
+
+
+def test_a_budget_floor_above_the_cap_is_refused():
+    with pytest.raises(ValueError, match="budget_floor=0.8 is above 1 − plans.reserve"):
+        ScenarioConfig(plans={"budget_floor": 0.8})

@@ -8,8 +8,9 @@ visited cell, or a random station for the EPOS baseline; exact, over all orders)
 
 A leg of d metres takes ceil(d / v / 60) timeline minutes; the time in air that is not flying
 (waiting out a leg's last minute, sensing) is hovering. Each plan draws its own energy budget
-uniformly between the cheapest trip (each visited cell sensed one minute) and the most the
-drone may spend (S minutes in air, at most 1 − reserve of the battery); the sensing minutes
+uniformly between the cheapest trip (each visited cell sensed one minute; or `plans.budget_floor`
+of the battery, where that is more) and the most the drone may spend (S minutes in air, at most
+1 − reserve of the battery); the sensing minutes
 are as many as the budget pays for, split evenly over J (the first cells get the remainder).
 The plan's cost is exactly E = (C_f·t_f + C_h·t_h)/B of that timeline.
 
@@ -285,7 +286,11 @@ class PlanGenerator:
                 f"{1 - self.cfg.plans.reserve:.0%} of the battery: lower plans.reserve or "
                 "plans.visited_cells, or use smaller cells"
             )
-        budget = e_min + budget_u * (e_cap - e_min)
+        floor = self.cfg.plans.budget_floor
+        # the original rule draws from the cheapest trip; a floor (issue 10's calibration) raises
+        # that start to a battery fraction, where the trip and the cap allow
+        lo = e_min if floor <= 0 else np.maximum(e_min, np.minimum(floor * pm.battery_j, e_cap))
+        budget = lo + budget_u * (e_cap - lo)
         # Largest airtime the budget pays for: hover power fills all non-flying time.
         air = np.floor((budget - pm.flight_w * flight_s + pm.hover_w * flight_s) / (60.0 * pm.hover_w) + 1e-9)
         air = np.clip(air.astype(np.int64), fly_min + J, S)
