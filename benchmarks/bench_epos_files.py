@@ -10,10 +10,11 @@ temporary folder: 64 plans × 1 920 dimensions an agent, sparse 0/1 plans with a
 (6–12), plan costs in [0, 1), a 0/1 goal (30 % ones). For each size and global cost it prints:
 parsing (`read_dataset` + `problem`, reported apart), then per iteration the default path and
 `--exact` exactly as `dorl epos run` calls them (`run_fast(..., measure_bytes=True)`), the default's
-decisions alone (without the byte count), whether default and `--exact` selected the same plans
-with the same costs, and with `--reference` the reference's per iteration (its run at N = 201
-iterations minus its run at 1, over N − 1: JVM start-up and parsing cancel out) and
-whether it selected the same plans. The reference is I-EPOS built locally from
+CPU time (this thread's, best of the runs: the wall time on a shared machine includes waiting
+for a core), the default's decisions alone (without the byte count), whether default and
+`--exact` selected the same plans with the same costs and byte counts, and with `--reference`
+the reference's per iteration (its run at N = 201 iterations minus its run at 1, over N − 1: JVM
+start-up and parsing cancel out) and whether it selected the same plans. The reference is I-EPOS built locally from
 github.com/epournaras/EPOS with `mvn package` (the jar is never committed); its `RMSE` is our
 `epos-rmse` and it has no plain `rmse`. Load averages are printed with the figures.
 """
@@ -59,22 +60,25 @@ def load(agents: int) -> str:
 
 
 def ours(folder: Path, cost: str, iterations: int, exact: bool, measure_bytes: bool = True):
-    """`dorl epos run`'s code path after parsing: (result, seconds)."""
+    """`dorl epos run`'s code path after parsing: (result, wall seconds, this thread's CPU seconds)."""
     data = read_dataset(folder)
     problem = data.problem(sparse=not exact)
     config = dataclasses.replace(EposConfig(global_cost=cost, iterations=iterations), arithmetic="reference")
-    t0 = time.perf_counter()
+    c0, t0 = time.thread_time(), time.perf_counter()
     result = run_fast(problem, config, measure_bytes=measure_bytes)
-    return result, time.perf_counter() - t0
+    return result, time.perf_counter() - t0, time.thread_time() - c0
 
 
 def best(fn, repeats: int):
-    out, secs = fn()
+    """The fastest of `repeats` runs, wall and CPU time each (the machine is shared: the least
+    disturbed run is the closest to the code's own cost)."""
+    out, secs, cpu = fn()
     for _ in range(repeats - 1):
-        r, s = fn()
+        r, s, c = fn()
         if s < secs:
             out, secs = r, s
-    return out, secs
+        cpu = min(cpu, c)
+    return out, secs, cpu
 
 
 # --- the reference ---------------------------------------------------------------------------------
@@ -150,15 +154,19 @@ def main() -> None:
             t2 = time.perf_counter()
             print(f"\n{agents} agents x {PLANS} plans x {DIM} dims: parse {1000 * (t1 - t0):.0f} ms, "
                   f"sparse problem {1000 * (t2 - t1):.0f} ms  [{load(agents)}]")
-            print(f"  {'cost':10s} {'default':>10s} {'decisions':>10s} {'--exact':>10s} {'exact/def':>9s} same"
+            print(f"  {'cost':10s} {'default':>10s} {'(cpu)':>10s} {'decisions':>10s} {'--exact':>10s} "
+                  f"{'exact/def':>9s} same"
                   + ("   reference  ref/def  ref same" if args.reference else ""))
             for cost in costs:
-                fast, t_fast = best(lambda: ours(folder, cost, iterations, exact=False), args.repeats)
-                _, t_dec = best(lambda: ours(folder, cost, iterations, exact=False, measure_bytes=False), args.repeats)
-                exact, t_exact = best(lambda: ours(folder, cost, iterations, exact=True), 1)
-                same = fast.selected == exact.selected and fast.global_cost == exact.global_cost
+                fast, t_fast, c_fast = best(lambda: ours(folder, cost, iterations, exact=False), args.repeats)
+                _, t_dec, _ = best(lambda: ours(folder, cost, iterations, exact=False, measure_bytes=False),
+                                   args.repeats)
+                exact, t_exact, _ = best(lambda: ours(folder, cost, iterations, exact=True), 1)
+                same = (fast.selected == exact.selected and fast.global_cost == exact.global_cost
+                        and fast.bytes == exact.bytes)
                 per = lambda s: 1000 * s / fast.iterations  # noqa: E731
-                line = (f"  {cost:10s} {per(t_fast):8.2f}ms {per(t_dec):8.2f}ms {per(t_exact):8.1f}ms "
+                line = (f"  {cost:10s} {per(t_fast):8.2f}ms {per(c_fast):8.2f}ms {per(t_dec):8.2f}ms "
+                        f"{per(t_exact):8.1f}ms "
                         f"{t_exact / t_fast:8.1f}x {same}")
                 if args.reference and cost in JAVA_NAME:
                     work = tmp / "reference"

@@ -1,10 +1,13 @@
-"""The vectorised fast path selects exactly what the cores select, for the same seed."""
+"""The vectorised fast path selects exactly what the cores select, for the same seed, and counts
+the bytes the cores' messages take without encoding them (`wire_size`)."""
 
 import numpy as np
 import pytest
 
+from dorl_runtime.epos import wire, wire_size
 from dorl_runtime.epos.engine import run_cores
 from dorl_runtime.epos.fast import run_fast
+from dorl_runtime.epos.messages import Down, Up
 from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.epos.testing import check_result, random_problem
 
@@ -70,3 +73,58 @@ def test_storage_never_changes_a_decision_under_reference_arithmetic():
         a, b, c = run_cores(problem, config), run_cores(dense, config), run_fast(problem, config)
         assert a.selected == b.selected == c.selected
         assert a.global_cost == b.global_cost == c.global_cost
+
+
+def _random_vector(rng, kind: str, dim: int) -> np.ndarray:
+    """A vector meant to land on one wire kind (or near the boundary between two)."""
+    v = np.zeros(dim)
+    if kind == "zero":
+        return v
+    nnz = int(rng.integers(1, dim + 1)) if rng.random() < 0.5 else int(rng.integers(1, max(2, dim // 8)))
+    idx = np.sort(rng.choice(dim, nnz, replace=False))
+    if kind == "ones":
+        v[idx] = 1.0
+    elif kind == "int":
+        scale = float(2 ** int(rng.choice([2, 7, 8, 15, 16, 31, 32, 50])))
+        v[idx] = np.round(rng.uniform(-scale, scale, nnz))
+        v[idx[0]] = scale - 1 if rng.random() < 0.5 else -scale  # the width boundaries themselves
+    elif kind == "float":
+        v[idx] = rng.normal(0, 10, nnz)
+    else:  # integers and one non-integer (a float kind), or huge integers past 2^53
+        v[idx] = rng.integers(-3, 4, nnz).astype(float)
+        v[idx[-1]] = 0.5 if kind == "mixed" else 2.0**60
+        if kind == "mixed" and rng.random() < 0.3:
+            v[idx[-1]] = -0.0  # a negative zero counts as zero
+    return v
+
+
+def test_analytic_message_sizes_equal_the_encoded_sizes():
+    rng = np.random.default_rng(11)
+    kinds = ("zero", "ones", "int", "float", "mixed", "huge")
+    seen = set()
+    for trial in range(400):
+        dim = int(rng.choice([1, 3, 17, 255, 256, 300, 1920, 70000]))
+        vecs = np.stack([_random_vector(rng, kinds[(trial + j) % len(kinds)], dim) for j in range(4)])
+        if dim > 300 and rng.random() < 0.5:  # long gaps: gap widths of 2 and 4 bytes
+            vecs[:, : dim - 1] = 0.0
+        sizes = wire_size.vector_sizes(vecs)
+        for v, size in zip(vecs, sizes):
+            seen.add(wire.encode_vector(v)[0])
+            run, epoch, it, sender = (int(rng.choice([0, 1, 127, 128, 70000, -1, -33, -40000, 2**40, -(2**40)]))
+                                      for _ in range(4))
+            epoch, it = abs(epoch), abs(it)
+            count = int(rng.integers(1, 2**20))
+            up = Up(run, epoch, it, sender, count, v, float(rng.normal()), float(rng.normal()))
+            down = Down(run, epoch, it, sender, count, bool(rng.random() < 0.5), bool(rng.random() < 0.5), v,
+                        float(rng.normal()), float(rng.normal()))
+            assert wire_size.up_size(run, epoch, it, sender, count, size) == len(wire.encode(up))
+            assert wire_size.down_size(run, epoch, it, sender, count, size) == len(wire.encode(down))
+    assert seen == set(range(5))  # every vector kind was exercised
+
+
+def test_fast_path_byte_count_equals_the_cores_encoded_bytes():
+    # the cores encode every message they send; ids past 127 and 255 widen the sender fields
+    for kind, seed, first in (("sparse", 1, 0), ("dense", 2, 120), ("sparse", 3, 250), ("sparse", 4, 65530)):
+        problem = random_problem(21, 5, 300, kind=kind, seed=seed, ids=tuple(range(first, first + 42, 2)))
+        config = EposConfig(global_cost="var", iterations=6, seed=seed)
+        assert run_fast(problem, config, measure_bytes=True).bytes == run_cores(problem, config).bytes

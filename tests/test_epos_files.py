@@ -94,3 +94,37 @@ def test_cli_default_and_exact_agree(tmp_path):
         outs.append(json.loads(proc.stdout))
     for key in ("selected", "global_cost", "local_cost", "unfairness", "messages", "bytes"):
         assert outs[0][key] == outs[1][key]
+
+
+def _ties_dataset(folder: Path, kind: str, agents: int, plans: int, dim: int, seed: int) -> Path:
+    """Files shaped like the benchmark's, smaller: 0/1 plans with a handful of ones and a 0/1 goal
+    (most candidates tie exactly in the moments), or integer plans with negative values too."""
+    rng = np.random.default_rng(seed)
+    data = {}
+    for a in range(agents):
+        values = np.zeros((plans, dim))
+        for row in values:
+            idx = rng.choice(dim, int(rng.integers(2, 7)), replace=False)
+            row[idx] = 1.0 if kind == "ones" else rng.integers(-2, 4, idx.size)
+        data[a] = (values, np.round(rng.random(plans), 2))
+    goal = (rng.random(dim) < 0.3).astype(np.float64)
+    return write_dataset(folder, data, goal)
+
+
+TIE_CASES = [(kind, cost, seed) for kind in ("ones", "signed") for cost in GLOBAL_COSTS for seed in range(2)]
+
+
+@pytest.mark.parametrize("kind,cost,seed", TIE_CASES, ids=lambda v: str(v))
+def test_default_selects_what_exact_selects_through_convergence(tmp_path, kind, cost, seed):
+    # long enough for the tree to settle: the default then reuses objectives whose bases did not
+    # change and skips nodes whose children did not change; the selections must stay --exact's
+    data = read_dataset(_ties_dataset(tmp_path, kind, 23 + 9 * seed, 24, 150, 7 * seed + len(cost)))
+    beta = tuple(np.round(np.linspace(0.05, 0.4, data.problem().agents), 3)) if seed == 1 else 0.0
+    config = EposConfig(global_cost=cost, iterations=30, arithmetic="reference", seed=seed, beta=beta,
+                        alpha=0.05 if seed == 1 else 0.0, children=2 + seed)
+    exact = GenericRun(data.problem(), config).run(measure_bytes=True, run=3)
+    fast = run_fast(data.problem(sparse=True), config, measure_bytes=True, run=3)
+    assert fast.selected == exact.selected
+    assert fast.global_cost == exact.global_cost
+    assert fast.local_cost == exact.local_cost and fast.unfairness == exact.unfairness
+    assert (fast.messages, fast.bytes) == (exact.messages, exact.bytes)

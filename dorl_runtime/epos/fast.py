@@ -7,7 +7,8 @@ reduced to which subtrees are kept. So for the same problem, config and seed thi
 what `engine.run_cores` returns (a test proves it), at a fraction of the cost.
 
 It counts the 2·(U − 1) messages per iteration the cores would send and, with
-`measure_bytes=True`, encodes each of them to report the same byte total.
+`measure_bytes=True`, reports the bytes they would take on the wire: the integer path computes
+each message's size from its counts (`wire_size.py`), the generic (reference) path encodes each.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import time
 
 import numpy as np
 
-from dorl_runtime.epos import wire
+from dorl_runtime.epos import wire, wire_size
 from dorl_runtime.epos.costs import GlobalCost, local_costs
 from dorl_runtime.epos.fast_sparse import SparseRun, reference_mode_fits
 from dorl_runtime.epos.kernels import (
@@ -43,10 +44,8 @@ def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = 
     if problem.integral and (problem.model(config).integral or reference_mode_fits(problem, config)):
         sparse = SparseRun(problem, config)
         if measure_bytes:
-            d = problem.dim
-            sparse.on_iteration = lambda r, it, G, gd, gq: _count_bytes(
-                r.order, r.tree, it, r.n_sent, r.new[:, :d], r.new[:, d + 1], r.new[:, d + 2], r.kept_last, r.final,
-                G, gd, gq, run)
+            d, count = problem.dim, _ByteCount(sparse.order, sparse.tree, run)
+            sparse.on_iteration = lambda r, it, G, gd, gq: count(it, int(r.n_sent[0]), r.new[: r.u, :d])
         return sparse.run()
     return GenericRun(problem, config).run(measure_bytes=measure_bytes, run=run)
 
@@ -176,8 +175,45 @@ def _batches(pos: np.ndarray, plans: list[PlanSet], local: list[np.ndarray],
             for i in range(0, pos.size, step)]
 
 
+class _ByteCount:
+    """Encoded size of every message the cores would send in an iteration, without encoding.
+
+    `wire_size` gives each message's length from its fields and its vector's counts (proven equal
+    to `len(wire.encode(...))` in tests/test_epos_fast.py); the header fields that never change
+    in a fault-free run (run, epoch 0, senders, subtree sizes) are summed once.
+    """
+
+    def __init__(self, order, tree: Tree, run: int) -> None:
+        self.run, self.count = run, tree.size - 1
+        self.up_fixed = sum(wire_size.up_size(run, 0, 0, order[p], int(tree.subtree[p]), 0) - 1
+                            for p in range(1, tree.size))
+        self.down_fixed = sum(wire_size.down_size(run, 0, 0, order[int(tree.parent[p])], 1, 0) - 2
+                              for p in range(1, tree.size))
+        self.last: np.ndarray | None = None  # last iteration's responses and their sizes: most repeat
+        self.sizes = np.zeros(tree.size, dtype=np.int64)
+
+    def __call__(self, it: int, agents: int, responses: np.ndarray) -> int:
+        """Bytes of iteration `it`; `responses` (U, D) holds the subtrees' responses by heap
+        position as sent up, so row 0, the root's, is the global response sent down."""
+        if self.count == 0:
+            return 0
+        if self.last is None:
+            self.last = responses.copy()
+            self.sizes[:] = wire_size.vector_sizes(responses)
+        else:
+            changed = (~(responses == self.last).all(axis=1)).nonzero()[0]
+            if changed.size:
+                self.last[changed] = responses[changed]
+                self.sizes[changed] = wire_size.vector_sizes(self.last[changed])
+        per = wire_size.int_size(it)
+        ups = self.up_fixed + self.count * per + int(self.sizes[1:].sum())
+        downs = self.down_fixed + self.count * (per + wire_size.int_size(agents) + int(self.sizes[0]))
+        return ups + downs
+
+
 def _count_bytes(order, tree, it, n, new_sub, new_d, new_q, kept, final, G, gd, gq, run) -> int:
-    """Encoded size of every message the cores would send in this iteration."""
+    """Encoded size of every message the cores would send in this iteration, by encoding each:
+    the reference path's count (`--exact`), which the default's `_ByteCount` is checked against."""
     total = 0
     g_vec = wire.encode_vector(G)
     for p in range(1, tree.size):

@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from dorl_runtime.epos.costs import GlobalCost, local_costs
+from dorl_runtime.epos.costs import _EPS, GlobalCost, local_costs
 from dorl_runtime.epos.kernels import (
     PlanBatch, StopRule, Weights, accepted_children, combination_bits, combination_local_sums, plan_local_sums,
     reservoir_argmin_rows, valid_combinations, weigh,
@@ -58,6 +58,30 @@ def reference_mode_fits(problem: EposProblem, config: EposConfig) -> bool:
     return problem.dim * (2.0 * problem.agents * peak + goal) ** 2 < _EXACT_LIMIT
 
 
+def _left_to_right(rows: np.ndarray) -> np.ndarray:
+    """Each row's sum, added left to right as the reference's loop adds (`np.sum` is pairwise).
+
+    A few rows are scanned as they lie; more are laid out dims-first, where numpy's reduction
+    over axis 0 adds row after row, vectorised across the candidates (never a single column:
+    that one numpy sums pairwise).
+    """
+    if rows.shape[0] <= _SCAN_ROWS:
+        return np.add.accumulate(rows, axis=1)[:, -1]
+    return np.add.reduce(np.ascontiguousarray(rows.T), axis=0)
+
+
+_SCAN_ROWS = 6  # below this many candidates a row scan beats the dims-first reduction
+
+
+def _unique(keys: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
+    """`np.unique(keys, return_inverse=True)` for keys in [0, bound), by a table (a tenth of
+    `np.unique`'s cost on the few keys of a decision)."""
+    present = np.zeros(bound, dtype=bool)
+    present[keys] = True
+    rank = np.cumsum(present) - 1
+    return present.nonzero()[0], rank[keys]
+
+
 class _Group:
     """Static tables of one decision group: the positions a..b−1, which decide together."""
 
@@ -80,6 +104,11 @@ class _Group:
         self.gather_idx = idx + (np.arange(b - a) * width)[:, None, None]
         self.scatter_idx = self.gather_idx + a * width
         self.ext = np.zeros((b - a, width))  # the base, with a scratch column that stays 0
+        # reference-arithmetic costs of plans already recomputed, valid while the agent's base is
+        # the one they were computed on (a converged tree repeats its bases iteration after iteration)
+        self.cache_base = np.full((b - a, dim), np.nan)  # NaN never equals a base: starts stale
+        self.cache_vals = np.full(batch.s1.shape, np.nan)
+        self.obj, self.obj_base = None, np.full((b - a, dim), np.nan)  # the last objective and its bases
 
 
 class SparseRun:
@@ -95,6 +124,12 @@ class SparseRun:
     them (`GlobalCost.direct` on the dense response), and the scan runs on these values. A
     candidate outside the band is above or below the running minimum in both arithmetics, so it
     draws nothing and switches the same way: the selections are the reference's, to the bit.
+
+    What a settled tree repeats is not recomputed, and nothing reused is approximate: without α
+    and β an agent's plan objectives are a function of its base alone, so a group whose bases
+    are all as last time reuses last time's objectives; a recomputed cost is kept per agent and
+    plan while the agent's base stays the same; a node none of whose children changed has one
+    response under every combination, so its combinations tie exactly in either arithmetic.
     """
 
     def __init__(self, problem: EposProblem, config: EposConfig) -> None:
@@ -182,7 +217,7 @@ class SparseRun:
         stop = StopRule(self.cfg, model)
         for it in range(self.cfg.iterations):
             fresh = it == 0
-            self.G = G
+            self.G, self.G_ref = G, None  # G_ref: G's cost in the reference's arithmetic, when needed
             n = self.n_fresh if fresh else self.n_full
             prev_sel = sel.copy()
             held_prev, new = held, spare
@@ -238,6 +273,11 @@ class SparseRun:
             vec = nc[:, :, :D].sum(axis=1)
         else:
             d = nc[:, :, :D] - pc[:, :, :D]  # zero for a missing or unchanged child
+            if not self.weighted and not d.any():
+                # no child changed: every combination is the same response, so each node's valid
+                # combinations tie exactly in either arithmetic (and draw as the reference draws)
+                choice = reservoir_argmin_rows(gr.combo_pad, self.bank, gr.pos)
+                return self._accept(gr, accepted_children(choice, k, gr.has), nc, pc, d, agg, prev_agg, False, None)
             gram = np.einsum("bid,bjd->bij", d, d)
             quad = np.add.reduce((self.bits @ gram) * self.bits, axis=-1)  # (B, C): bᵀ·Gram·b
             if self.sq_form:
@@ -247,18 +287,23 @@ class SparseRun:
                 # else ‖x − g‖² less what every combination shares: same order, same ties
             else:
                 lc = self.bits @ (d @ self.lin_w)  # (B, C, 3): Σ, Σg·, ΣG· of each combination
-                obj = self.model.from_moments(gm[0] + lc[:, :, 0], gm[1] + 2.0 * lc[:, :, 2] + quad,
-                                              gm[2] + lc[:, :, 1])
+                s1, s2 = gm[0] + lc[:, :, 0], gm[1] + 2.0 * lc[:, :, 2] + quad
+                obj = self.model.from_moments(s1, s2, gm[2] + lc[:, :, 1])
             g = obj
             if self.weighted:
                 obj = self._weigh_combinations(gr, g, nc, pc, gd, gq, n)
             obj = obj + gr.combo_pad
             if self.refine:
-                obj = self._refine(obj, g, lambda bs, cs: self._combination_vectors(d, bs, cs),
+                obj = self._refine(obj, g, lambda bs, cs: self._combination_costs(d, gram, s1, s2, bs, cs),
                                    lambda g2: self._weigh_combinations(gr, g2, nc, pc, gd, gq, n) + gr.combo_pad
                                    if self.weighted else g2 + gr.combo_pad)
             choice = reservoir_argmin_rows(obj, self.bank, gr.pos)
             take = accepted_children(choice, k, gr.has)
+        return self._accept(gr, take, nc, pc, None if fresh else d, agg, prev_agg, fresh, vec if fresh else None)
+
+    def _accept(self, gr: _Group, take, nc, pc, d, agg, prev_agg, fresh, vec) -> np.ndarray:
+        """`kernels.accept_children` for the group: fills agg (A and its local sums); returns take."""
+        D, k = self.dim, self.k
         mine = agg[gr.a : gr.b]
         if fresh:
             mine[:, :D] = vec
@@ -272,40 +317,144 @@ class SparseRun:
         mine[:, D + 1 :] = acc
         return take
 
-    def _combination_vectors(self, d: np.ndarray, bs: np.ndarray, cs: np.ndarray) -> np.ndarray:
-        """The responses G + Σ_{j∈S} d_j of combinations cs of nodes bs, dims-first (D, M); exact
-        integers, so the very vectors the reference forms as G − Σ prev + Σ combination."""
-        x = np.einsum("mk,mkd->md", self.bits[cs], d[bs])
-        x += self.G
-        return np.ascontiguousarray(x.T)
+    def _combination_costs(self, d, gram, s1, s2, bs, cs) -> np.ndarray:
+        """Reference-arithmetic global costs of combinations cs of nodes bs.
+
+        A combination's response is G + Σ_{j∈S} d_j (exact integers: the very vector the
+        reference forms as G − Σ prev + Σ combination). Combinations that differ only in
+        children whose response did not change (d_j = 0) are the same vector, so each distinct
+        one is computed once, and G itself once an iteration.
+        """
+        k, C = self.k, self.bits.shape[0]
+        live = (np.einsum("bjj->bj", gram) > 0) @ (1 << np.arange(k))  # bit j: child j changed
+        canon = cs & live[bs]
+        out = np.empty(bs.size)
+        kept = canon == 0  # takes no change that matters: the response is G
+        if kept.any():
+            if self.G_ref is None:
+                at = bs[kept][0]
+                self.G_ref = float(self._reference_costs(self.G[None].copy(), s1[at, :1], s2[at, :1])[0])
+            out[kept] = self.G_ref
+        rest = (~kept).nonzero()[0]
+        if rest.size:
+            uniq, inv = _unique(bs[rest] * C + canon[rest], (int(bs.max()) + 1) * C)
+            ub, uc = uniq // C, uniq % C
+            x = np.einsum("mk,mkd->md", self.bits[uc], d[ub])
+            x += self.G
+            out[rest] = self._reference_costs(x, s1[ub, uc], s2[ub, uc])[inv]
+        return out
+
+    def _plan_costs(self, gr: _Group, s1, s2, bs: np.ndarray, ls: np.ndarray) -> np.ndarray:
+        """Reference-arithmetic global costs of plans ls of agents bs, from the group's cache
+        where the agent's base is unchanged since they were computed."""
+        D = self.dim
+        rows = _unique(bs, gr.b - gr.a)[0]
+        stale = rows[~(gr.ext[rows, :D] == gr.cache_base[rows]).all(axis=1)]
+        if stale.size:
+            gr.cache_base[stale] = gr.ext[stale, :D]
+            gr.cache_vals[stale] = np.nan
+        vals = gr.cache_vals[bs, ls]
+        todo = np.isnan(vals).nonzero()[0]
+        if todo.size:
+            tb, tl = bs[todo], ls[todo]
+            if self.model.name == "var":
+                new = self._plan_variances(gr, tb, tl, s1[tb, tl])
+            else:
+                new = self._reference_costs(self._plan_vectors(gr, tb, tl), s1[tb, tl], s2[tb, tl])
+            vals[todo] = new
+            gr.cache_vals[tb, tl] = new
+        return vals
+
+    def _plan_variances(self, gr: _Group, bs: np.ndarray, ls: np.ndarray, s1: np.ndarray) -> np.ndarray:
+        """The reference's var of plans ls of agents bs on their bases.
+
+        `_java_var` sums (x_i − μ)² left to right, μ = Σx / D. Near ties share Σx, so their
+        candidates share μ: per (agent, μ) the terms (base_i − μ)² are formed once, and each
+        candidate's terms are those with its plan's few entries replaced by (base_i + p_i − μ)²,
+        each computed as the reference computes it (x_i is an exact integer either way).
+        """
+        batch, D, n = gr.batch, self.dim, float(self.dim)
+        width = gr.b - gr.a
+        keys, inv = np.unique(s1.astype(np.int64) * width + bs, return_inverse=True)  # (Σx, agent) pairs
+        rows, means = keys % width, (keys // width).astype(np.float64) / n
+        terms = gr.ext[rows, : D + 1] - means[:, None]  # with the scratch column D, where padding lands
+        terms *= terms
+        terms = terms[inv]  # each candidate's terms as if its plan were 0
+        cols = gr.local_idx[bs, ls]  # (M, K), padded with D
+        x = gr.ext[bs[:, None], cols] + (1.0 if batch.val is None else batch.val[bs, ls])
+        x -= means[inv][:, None]
+        x *= x
+        terms[np.arange(bs.size)[:, None], cols] = x
+        return _left_to_right(terms[:, :D]) / n
 
     def _plan_vectors(self, gr: _Group, bs: np.ndarray, ls: np.ndarray) -> np.ndarray:
-        """The responses base + p of plans ls of agents bs, dims-first (D, M); exact integers."""
+        """The responses base + p of plans ls of agents bs, one a row (M, D); exact integers."""
         batch, D = gr.batch, self.dim
-        x = gr.ext[bs, : D + 1].copy()  # the base and its scratch column (padding lands there)
+        x = gr.ext[bs, : D + 1]  # the base and its scratch column (padding lands there): a copy
         cols = gr.local_idx[bs, ls]  # (M, K), padded with D
         x[np.arange(bs.size)[:, None], cols] += 1.0 if batch.val is None else batch.val[bs, ls]
-        return np.ascontiguousarray(x[:, :D].T)
+        return x[:, :D]
 
-    def _refine(self, obj: np.ndarray, g: np.ndarray, vectors, weigh_again) -> np.ndarray:
+    def _reference_costs(self, x: np.ndarray, s1: np.ndarray, s2: np.ndarray) -> np.ndarray:
+        """`GlobalCost.direct` of integer responses x (M, D), the caller's to overwrite, given
+        their Σx and Σx².
+
+        The reference's left-to-right Σx and Σx² of integers below 2^52 are exact, so they are
+        the moments' exact integers, and the passes that would recompute them are skipped; every
+        other operation is `direct`'s, in its order, and every sum is left to right.
+        """
+        model, n = self.model, float(self.dim)
+        if model.name == "rss":
+            t = x / (np.sqrt(s2) + _EPS)[:, None]
+            t -= model.goal_unit
+            t *= t
+            return _left_to_right(t)
+        mean = s1 / n
+        if model.name == "var":
+            x -= mean[:, None]
+            x *= x
+            return _left_to_right(x) / n
+        c = x - mean[:, None]
+        std = np.sqrt(_left_to_right(c * c) / n)
+        if model.name == "xcorr":
+            c *= model.goal_centred
+            return -1.0 * (_left_to_right(c) / (n * model.goal_std * std + _EPS))
+        if model.name != "epos-rmse":
+            raise ValueError(f"no reference recomputation for {model.name}")
+        t = model.goal_centred * (std / (model.goal_std + _EPS))[:, None] + mean[:, None]
+        t -= x
+        t *= t
+        return np.sqrt(_left_to_right(t) / n)
+
+    def _refine(self, obj: np.ndarray, g: np.ndarray, costs, weigh_again) -> np.ndarray:
         """The objective with every near tie of the argmin's scan in the reference's arithmetic.
 
         `obj` (B, M) is the moment-form objective (padding +inf), `g` the global costs it came
-        from; `vectors(bs, ms)` gives those candidates' responses, `weigh_again(g)` the objective
-        of global costs g. Marked: in each row with a candidate within the band of the running
-        minimum before it, every candidate at or below the highest such band — the near-tied
-        candidates and every running minimum they could be compared with in either arithmetic.
+        from; `costs(bs, ms)` gives those candidates' reference-arithmetic global costs,
+        `weigh_again(g)` the objective of global costs g. Recomputed: every candidate within the
+        band of the running minimum before it (a near tie), and every earlier candidate within
+        that band (the running minimum it is compared with in the reference's arithmetic is one
+        of them). Any other candidate is above or below its running minimum by more than the
+        band in both arithmetics, so it compares the same way with or without recomputation.
         """
-        prior = np.minimum.accumulate(obj, axis=1)
-        prior = np.concatenate([np.full((obj.shape[0], 1), np.inf), prior[:, :-1]], axis=1)
-        band = _NEAR_TIE * (1.0 + np.abs(np.where(np.isfinite(prior), prior, 0.0)))
-        near = np.isfinite(obj) & (np.abs(obj - prior) <= band)
+        # the first candidate of a row is finite and padding (+inf) only ends a row, so every
+        # running minimum is finite: the first column's NaN and padding compare False below
+        prior = np.empty_like(obj)
+        prior[:, 0] = np.nan
+        np.minimum.accumulate(obj[:, :-1], axis=1, out=prior[:, 1:])
+        band = np.abs(prior)
+        band += 1.0
+        band *= _NEAR_TIE
+        near = np.abs(obj - prior) <= band
         if not near.any():
             return obj
-        ceiling = np.where(near, prior + band, -np.inf).max(axis=1, keepdims=True)
-        bs, ms = np.nonzero(np.isfinite(obj) & (obj <= ceiling))
+        reach = np.where(near, prior + band, -np.inf)
+        later = np.maximum.accumulate(reach[:, ::-1], axis=1)  # column t: the highest reach at or after −1 − t
+        need = near
+        need[:, :-1] |= obj[:, :-1] <= later[:, -2::-1]  # within the reach of a later near tie
+        bs, ms = need.nonzero()
         g = np.array(g, dtype=np.float64)  # own copy: g may be a view the caller keeps
-        g[bs, ms] = self.model.direct(vectors(bs, ms), axis=0)
+        g[bs, ms] = costs(bs, ms)
         return weigh_again(g)
 
     def _from_sq(self, sq: np.ndarray) -> np.ndarray:
@@ -328,6 +477,25 @@ class SparseRun:
         np.subtract(G, held_prev[a:b, :D], out=base)  # G − own_prev − A_prev, exactly
         if gr.inner:
             base += mine[:, :D]
+        if not self.weighted and gr.obj is not None and (base == gr.obj_base).all():
+            # unweighted, a plan's objective is a function of base + plan alone: every base as
+            # last time (a converged tree), every objective as last time, recomputations included
+            obj = gr.obj
+        else:
+            obj = self._plan_objective(gr, base, ext, held_prev, mine, prev_agg, gd, gq, prev_sel, n)
+            if not self.weighted:
+                gr.obj_base[:] = base
+                gr.obj = obj
+        chosen = reservoir_argmin_rows(obj, self.bank, gr.pos)
+        sel[a:b] = chosen
+        out = new[a:b]
+        out[:, :D] = mine[:, :D]
+        new.ravel()[gr.scatter_idx[rows, chosen]] += 1.0 if batch.val is None else batch.val[rows, chosen]
+        np.add(mine[:, D + 1 :], batch.local[rows, chosen], out=out[:, D + 1 :])  # as `kernels.subtree_response`
+
+    def _plan_objective(self, gr: _Group, base, ext, held_prev, mine, prev_agg, gd, gq, prev_sel, n) -> np.ndarray:
+        """The group's objective of every own plan on its base: (B, L), +inf on padding."""
+        a, b, batch, D = gr.a, gr.b, gr.batch, self.dim
         gathered = ext.ravel()[gr.gather_idx]
         dots = np.add.reduce(gathered if batch.val is None else gathered * batch.val, axis=-1)
         if self.shortcut:
@@ -344,8 +512,8 @@ class SparseRun:
                 obj = self._from_sq(dots)
             else:
                 b1 = np.add.reduce(base, axis=1)
-                obj = self.model.from_moments(b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2,
-                                              bg[:, None] + batch.sw)
+                s1, s2 = b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2
+                obj = self.model.from_moments(s1, s2, bg[:, None] + batch.sw)
             g = obj
             local = None
             if self.weighted:
@@ -357,12 +525,7 @@ class SparseRun:
                     out = weigh(g2, local, n[a:b], gr.weights) if local is not None else g2
                     return out if batch.valid is None else np.where(batch.valid, out, np.inf)
                 obj = self._refine(obj if batch.valid is None else np.where(batch.valid, obj, np.inf), g,
-                                   lambda bs, ls: self._plan_vectors(gr, bs, ls), weigh_again)
+                                   lambda bs, ls: self._plan_costs(gr, s1, s2, bs, ls), weigh_again)
         if batch.valid is not None:
             obj = np.where(batch.valid, obj, np.inf)
-        chosen = reservoir_argmin_rows(obj, self.bank, gr.pos)
-        sel[a:b] = chosen
-        out = new[a:b]
-        out[:, :D] = mine[:, :D]
-        new.ravel()[gr.scatter_idx[rows, chosen]] += 1.0 if batch.val is None else batch.val[rows, chosen]
-        np.add(mine[:, D + 1 :], batch.local[rows, chosen], out=out[:, D + 1 :])  # as `kernels.subtree_response`
+        return obj
