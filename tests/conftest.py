@@ -20,6 +20,7 @@ SWARM_GROUP = "swarm"
 SWARM_MODULES = {
     "test_agent_process.py",
     "test_flight_rejoin.py",
+    "test_forkserver.py",  # forks agents, namespaces included: other tests count processes and namespaces
     "test_learner_service.py",
     "test_swarm_cli.py",
     "test_swarm_deploy.py",

@@ -22,13 +22,12 @@ import os
 import shutil
 import socket
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 from dorl_runtime.agent import roles
 from dorl_runtime.agent.zconf import Credentials
-from dorl_runtime.swarm.children import Child, Children, dorl_command
+from dorl_runtime.swarm.children import Child, Children, agent_command, dorl_command
 from dorl_runtime.swarm.netns import Topology, delete_namespaces, netem_available
 from dorl_runtime.swarm.relay import DelayRelay
 from dorl_runtime.swarm.spec import SwarmError, SwarmSpec
@@ -147,6 +146,8 @@ class SwarmProcesses:
 
     async def start_router(self) -> None:
         spec = self.spec
+        # First, before any Zenoh session of ours: its imports run while the router starts.
+        self.children.start_forkserver(self._auth_env(None), spec.ready_timeout_s)
         if spec.needs_netns:
             self.topology = Topology(list(spec.agents), ledger=os.path.join(self._tmp, NETNS_LEDGER))
             self.topology.__enter__()
@@ -171,6 +172,8 @@ class SwarmProcesses:
             await self._wait_router(router)
         finally:
             dictionary.unlink(missing_ok=True)  # read at the router's start: no passwords left on disk
+        # the agents come next: fork them from a loaded server, or spawn them if it fails
+        await asyncio.to_thread(self.children.wait_forkserver)
 
     async def _start_relays(self) -> None:
         faults = self.spec.faults.faults if self.spec.faults else ()
@@ -194,15 +197,17 @@ class SwarmProcesses:
             raise SwarmError(f"router did not start (exit {router.proc.poll()}); see {self.children.log_dir}/router.log")
 
     def spawn_agents(self) -> None:
-        for a in self.spec.agents:
-            self.spawn_agent(a)
+        # one batch: the fork server has every request before it answers the first
+        self.children.spawn_many([self._agent_spawn(a) for a in self.spec.agents], fork=True)
 
     def spawn_agent(self, agent: int) -> Child:
         # Spawned from the loop's (main) thread: PR_SET_PDEATHSIG follows the spawning thread.
-        return self.children.spawn(
-            f"agent-{agent}", self.agent_argv(agent), env=self._auth_env(roles.agent_user(agent)),
-            netns=self.topology.agent_ns(agent) if self.topology else None,
-        )
+        return self.children.spawn_many([self._agent_spawn(agent)], fork=True)[0]
+
+    def _agent_spawn(self, agent: int) -> tuple[str, list[str], dict, str | None]:
+        """(name, argv, env, netns) of an agent: its role's credentials only, its namespace."""
+        return (f"agent-{agent}", self.agent_argv(agent), self._auth_env(roles.agent_user(agent)),
+                self.topology.agent_ns(agent) if self.topology else None)
 
     def agent_argv(self, agent: int) -> list[str]:
         spec = self.spec
@@ -213,10 +218,10 @@ class SwarmProcesses:
         else:
             endpoint = f"tcp/127.0.0.1:{self.port}"
         # The lean entry point: same options as `dorl agent`, without the rest of the CLI.
-        argv = [
-            sys.executable, "-m", "dorl_runtime.agent", "--id", str(agent), "--swarm", spec.swarm, "--connect", endpoint,
+        argv = agent_command(
+            "--id", str(agent), "--swarm", spec.swarm, "--connect", endpoint,
             "--lease-ms", str(spec.lease_ms), "--epos-timeout", str(spec.epos_timeout_s),
-        ]
+        )
         if spec.dataset is not None:
             argv += ["--dataset", str(spec.dataset)]
         if spec.max_plans is not None:

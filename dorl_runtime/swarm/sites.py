@@ -49,7 +49,6 @@ import os
 import secrets
 import shutil
 import subprocess
-import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,7 +56,7 @@ from typing import Any
 
 from dorl_runtime.agent import roles
 from dorl_runtime.agent.zconf import Credentials
-from dorl_runtime.swarm.children import Child, Children, dorl_command
+from dorl_runtime.swarm.children import Child, Children, agent_command, dorl_command
 from dorl_runtime.swarm.fly_remote import RemoteFlySpec, fly_remote
 from dorl_runtime.swarm.netns import SiteLink, Topology, join_namespaces, netem_available
 from dorl_runtime.swarm.processes import NETNS_LEDGER, NETNS_ROUTER_PORT, OWNER_FILE, RELAY_PORT, owner_record, reap_dead_runs
@@ -140,6 +139,8 @@ class TwoSites:
     async def start_routers(self) -> None:
         """The namespaces, the site link (delayed) and both routers, up and joined."""
         spec = self.spec
+        # before any Zenoh session of ours; its imports run while the namespaces and routers start
+        self.children.start_forkserver(self._env(None), spec.ready_timeout_s)
         self.site_a.__enter__()
         self.site_b.__enter__()
         self.link = join_namespaces(self.site_a.router_ns, self.site_b.router_ns)
@@ -164,6 +165,7 @@ class TwoSites:
         await self._router("router-b", self.site_b, ["--listen", f"tcp/0.0.0.0:{port}", "--connect", upstream,
                                                      "--trust-interface", self.link.if_b],
                            everyone, f"{roles.ROUTER_PREFIX}b")
+        await asyncio.to_thread(self.children.wait_forkserver)  # the drones come next
 
     def spawn_world(self, args: list[str]) -> Child:
         """The world service beside router A, with `args` (--config/--set, and --state/--incarnation
@@ -172,13 +174,14 @@ class TwoSites:
 
     def spawn_drones(self) -> None:
         spec = self.spec
+        batch = []
         for site in (self.site_a, self.site_b):
             for drone, link in site.links.items():
-                argv = [sys.executable, "-m", "dorl_runtime.agent", "--id", str(drone), "--swarm", spec.swarm,
-                        "--connect", f"tcp/{link.router_addr}:{NETNS_ROUTER_PORT}", "--lease-ms", str(spec.lease_ms),
-                        *spec.agent_args]
-                self.children.spawn(f"drone-{drone}", argv, env=self._env(roles.agent_user(drone)),
-                                    netns=link.netns)
+                argv = agent_command("--id", str(drone), "--swarm", spec.swarm,
+                                     "--connect", f"tcp/{link.router_addr}:{NETNS_ROUTER_PORT}",
+                                     "--lease-ms", str(spec.lease_ms), *spec.agent_args)
+                batch.append((f"drone-{drone}", argv, self._env(roles.agent_user(drone)), link.netns))
+        self.children.spawn_many(batch, fork=True)  # forked into each drone's namespace when the server runs
 
     def _joining(self) -> list[str]:
         """The options of a service beside a router: the swarm, that router, the lease."""
