@@ -17,7 +17,7 @@ Each run is the real command, `dorl swarm fly ... --json --log-dir D`, in a subp
   would cross the wire);
 - start-up is the report's `startup_s` (router, world and drones until the tree formed);
 - memory is VmRSS (largest sample) and VmHWM (the kernel's peak, last sample) from
-  /proc/PID/status of the drone processes, the children of that `swarm fly` process whose
+  /proc/PID/status of the drone processes, the descendants of that `swarm fly` process whose
   command line is `python -m dorl_runtime.agent --id ... --method ...`, sampled while they run;
 - an episode's wall time is the world's, from its log: "episode started" to "episode over" (the
   last period's observation round, one tree iteration, falls after it);
@@ -96,11 +96,19 @@ def is_drone(argv: list[str]) -> bool:
 
 
 def children_of(parent: int) -> list[int]:
-    """Direct children of `parent`: only this run's processes, never another engineer's swarm."""
-    out = []
+    """The descendants of `parent`: only this run's processes, never another engineer's swarm.
+    Drones forked by the fork server (swarm/forkserver.py) are its children, one level down."""
+    ppid: dict[int, int] = {}
     for entry in os.scandir("/proc"):
-        if entry.name.isdigit() and _status(int(entry.name)).get("PPid", "").strip() == str(parent):
-            out.append(int(entry.name))
+        if entry.name.isdigit():
+            p = _status(int(entry.name)).get("PPid", "").strip()
+            if p.isdigit():
+                ppid[int(entry.name)] = int(p)
+    out, frontier = [], {parent}
+    while frontier:
+        level = [pid for pid, pp in ppid.items() if pp in frontier]
+        out += level
+        frontier = set(level)
     return out
 
 

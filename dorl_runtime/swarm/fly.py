@@ -85,9 +85,9 @@ async def swarm_fly(spec: FlySpec) -> dict[str, Any]:
                          os.path.join(os.path.dirname(processes.socket_path), "world-state.json"), sw.ready_timeout_s)
     faults = FlyFaultInjector(processes, plan, world, take_back=spec.method != "greedy") if plan is not None else None
     try:
-        await processes.start_router()
+        # the world is the slowest process to come up (its imports, the testbed): started first
+        await processes.start_router(on_up=world.spawn)
         observer.open(processes.router_socket, processes.credentials_for(ORCHESTRATOR), sw.lease_ms)
-        world.spawn()
         processes.spawn_agents()
         t0 = time.monotonic()
         await observer.wait_formed(sw.agents, sw.ready_timeout_s, processes.exited)

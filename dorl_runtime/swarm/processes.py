@@ -23,6 +23,7 @@ import shutil
 import socket
 import subprocess
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 from dorl_runtime.agent import roles
@@ -144,7 +145,9 @@ class SwarmProcesses:
 
     # --- start ----------------------------------------------------------------------------------
 
-    async def start_router(self) -> None:
+    async def start_router(self, on_up: Callable[[], None] | None = None) -> None:
+        """The router (and the fork server); `on_up` runs as soon as the router serves, before the
+        wait for the fork server: a flying swarm's world starts there, beside the server's imports."""
         spec = self.spec
         # First, before any Zenoh session of ours: its imports run while the router starts.
         self.children.start_forkserver(self._auth_env(None), spec.ready_timeout_s)
@@ -172,6 +175,8 @@ class SwarmProcesses:
             await self._wait_router(router)
         finally:
             dictionary.unlink(missing_ok=True)  # read at the router's start: no passwords left on disk
+        if on_up is not None:
+            on_up()
         # the agents come next: fork them from a loaded server, or spawn them if it fails
         await asyncio.to_thread(self.children.wait_forkserver)
 
