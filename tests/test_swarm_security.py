@@ -131,6 +131,9 @@ def test_a_peer_with_one_agents_password_cannot_command_report_or_speak_for_othe
     keys = sw.keys
     with _session(sw, ORCHESTRATOR) as op, _session(sw, agent_user(1)) as attacker:
         watch = _Watcher(op, keys.prefix)
+        # the watcher's subscription reaches the router asynchronously: probe until it delivers
+        probe = keys.epos("2", "up", "1")
+        assert _wait(lambda: attacker.put(probe, b"probe") or watch.seen(probe))
         # GIVEN a peer logged in as agent 1
         stop = Envelope(keys.swarm, Kind.CTL, CTL_SENDER, 0, -1, 0, "", -1, pack_map({"cmd": "stop"})).encode()
         far = Envelope(keys.swarm, Kind.CTL, CTL_SENDER, 0, 10**6, 0, "", -1,
@@ -171,14 +174,17 @@ def test_replays_of_an_earlier_lifetime_are_refused(swarm, reference):
     sw, loop = swarm
     keys = sw.keys
     with _session(sw, ORCHESTRATOR) as op:
-        # GIVEN agent 2's EPOS messages of one run, recorded
+        # GIVEN agent 2's EPOS messages of one run, recorded (once the subscription delivers)
         watch = _Watcher(op, f"{keys.prefix}/epos")
+        with _session(sw, agent_user(2)) as probe_session:
+            probe = keys.epos("0", "up", "2")
+            assert _wait(lambda: probe_session.put(probe, b"probe") or watch.seen(probe))
         try:
             rec = loop.run_until_complete(sw.run())
         finally:
             watch.close()
     assert rec.completed
-    recorded = [(k, p) for k, p in watch.samples if k.endswith("/2")]
+    recorded = [(k, p) for k, p in watch.samples if k.endswith("/2") and p != b"probe"]
     assert recorded
     # WHEN agent 2 is killed and restarted (a new lifetime) ...
     old = sw.processes.agent(2)

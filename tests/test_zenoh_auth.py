@@ -190,6 +190,14 @@ def test_credentials_for_a_swarm_by_hand_make_a_router_that_enforces_roles(tmp_p
 
             sub = op.declare_subscriber("dorl/hand/**", on_sample)
             try:
+                # the subscription reaches the router asynchronously: probe until it delivers
+                for _ in range(100):
+                    agent.put("dorl/hand/report/1", b"probe")
+                    if arrived.wait(0.1):
+                        break
+                assert arrived.is_set(), "the operator's subscription never delivered"
+                got.clear()
+                arrived.clear()
                 # WHEN agent 1 puts on the orchestrator's ctl, on agent 0's report and on its own
                 agent.put("dorl/hand/ctl", b"stop")
                 agent.put("dorl/hand/report/0", b"forged")
@@ -198,6 +206,6 @@ def test_credentials_for_a_swarm_by_hand_make_a_router_that_enforces_roles(tmp_p
             finally:
                 sub.undeclare()
         # THEN only its own key reached the operator; a wrong agent password is refused outright
-        assert got == ["dorl/hand/report/1"]
+        assert set(got) == {"dorl/hand/report/1"}, got  # (a late probe may repeat it)
         with pytest.raises(Exception):
             open_session(_client(endpoint, Credentials("agent-1", "not-its-password"))).close()
