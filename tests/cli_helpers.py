@@ -30,3 +30,22 @@ def processes_mentioning(marker: str) -> list[int]:
         if marker in cmd and state != "Z":
             pids.append(int(d.name))
     return pids
+
+
+def running_swarm(dataset, agents: int, cfg):
+    """A real swarm (router + agent processes) over `dataset`'s first `agents` agents, up for a
+    module's tests: yields (Swarm, its event loop) and takes it all down, even on failure."""
+    import asyncio
+
+    # the orchestrator loads Zenoh: paid by the modules that form a swarm, not by every CLI test
+    from dorl_runtime.swarm.orchestrator import Swarm
+    from dorl_runtime.swarm.spec import SwarmSpec
+
+    loop = asyncio.new_event_loop()
+    sw = Swarm(SwarmSpec(str(dataset), list(range(agents)), cfg, ready_timeout_s=60, run_timeout_s=60))
+    try:
+        loop.run_until_complete(sw.__aenter__())
+        yield sw, loop
+    finally:
+        loop.run_until_complete(sw.__aexit__(None, None, None))
+        loop.close()

@@ -15,6 +15,7 @@ import threading
 import msgpack
 import numpy as np
 import pytest
+from cli_helpers import running_swarm
 
 from dorl_runtime.agent.envelope import Envelope, Kind, open_envelope, pack_map
 from dorl_runtime.agent.zconf import ZenohOptions, open_session
@@ -25,8 +26,6 @@ from dorl_runtime.epos.messages import Down, Up
 from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.epos.tree import build_tree
 from dorl_runtime.swarm.children import dorl_command
-from dorl_runtime.swarm.orchestrator import Swarm
-from dorl_runtime.swarm.spec import SwarmSpec
 from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 
 pytestmark = pytest.mark.timeout(120)
@@ -41,14 +40,7 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def swarm(dataset):
-    loop = asyncio.new_event_loop()
-    sw = Swarm(SwarmSpec(str(dataset), list(range(AGENTS)), CFG, ready_timeout_s=60, run_timeout_s=60))
-    try:
-        loop.run_until_complete(sw.__aenter__())
-        yield sw, loop
-    finally:
-        loop.run_until_complete(sw.__aexit__(None, None, None))
-        loop.close()
+    yield from running_swarm(dataset, AGENTS, CFG)
 
 
 def _reference(dataset, cfg: EposConfig = CFG, extra: tuple[str, ...] = ()) -> dict:

@@ -11,7 +11,6 @@ the router let through.
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import json
 import signal
@@ -20,6 +19,7 @@ import threading
 import time
 
 import pytest
+from cli_helpers import running_swarm
 
 from dorl_runtime.agent.commands import CTL_SENDER
 from dorl_runtime.agent.envelope import MAX_PAYLOAD, Envelope, Kind, open_envelope, pack_map
@@ -30,7 +30,6 @@ from dorl_runtime.epos import wire
 from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.swarm.children import dorl_command
 from dorl_runtime.swarm.orchestrator import Swarm
-from dorl_runtime.swarm.spec import SwarmSpec
 from dorl_runtime.swarm.synthetic import write_synthetic_dataset
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.xdist_group("swarm")]
@@ -56,14 +55,7 @@ def reference(dataset):
 
 @pytest.fixture(scope="module")
 def swarm(dataset):
-    loop = asyncio.new_event_loop()
-    sw = Swarm(SwarmSpec(str(dataset), list(range(AGENTS)), CFG, ready_timeout_s=60, run_timeout_s=60))
-    try:
-        loop.run_until_complete(sw.__aenter__())
-        yield sw, loop
-    finally:
-        loop.run_until_complete(sw.__aexit__(None, None, None))
-        loop.close()
+    yield from running_swarm(dataset, AGENTS, CFG)
 
 
 def _session(sw: Swarm, user: str):
