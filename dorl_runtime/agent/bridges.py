@@ -19,7 +19,7 @@ INBOX_BYTES = 32 << 20  # what a process's samples may hold waiting for its loop
 class ByteBudget:
     """The bytes of the samples waiting for a process's loop, bounded: a flood faster than the
     loop must not grow the process without bound. Beyond `max_bytes` a sample is dropped on
-    Zenoh's thread and counted (`dropped`); the loop gives back what it took (`release`)."""
+    Zenoh's thread and counted; the loop gives back what it took (`taken`)."""
 
     def __init__(self, max_bytes: int = INBOX_BYTES) -> None:
         self.max_bytes = max_bytes
@@ -35,21 +35,19 @@ class ByteBudget:
             self.waiting += n
             return True
 
-    def release(self, n: int) -> None:
+    def taken(self, n: int) -> int:
+        """The loop took a payload of `n` bytes: its room back, and the samples dropped since the
+        last call (for the caller to count)."""
         with self._lock:
             self.waiting -= n
-
-    def take_dropped(self) -> int:
-        """The samples dropped since the last call."""
-        with self._lock:
-            n, self.dropped = self.dropped, 0
-            return n
+            dropped, self.dropped = self.dropped, 0
+            return dropped
 
 
 def sample_bridge(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, channel: str,
                   budget: ByteBudget | None = None):
-    """Samples as (channel, key, payload bytes); with a `budget`, the loop must `release` each
-    payload's length once it took the item."""
+    """Samples as (channel, key, payload bytes); with a `budget`, the loop calls `taken` with
+    each payload's length once it took the item."""
 
     def callback(sample) -> None:
         try:

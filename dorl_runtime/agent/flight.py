@@ -425,10 +425,8 @@ class FlightLoop:
         body = Welcome(brain.episode.episode, brain.t, tuple(sorted(set(members) | admitted)),
                        brain.knowledge().to_body()).to_body()
         run = run_number(brain.episode.episode, brain.t, SELECTION)
-        size = len(Envelope(rt.keys.swarm, Kind.WELCOME, rt.name, rt.incarnation, run, 0, "", -1, body).encode())
         for j in sorted(admitted):
-            rt.put_env(Kind.WELCOME, j, "welcome", run, 0, "", -1, body)
-            log.count("observation", 1, size)
+            log.count("observation", 1, rt.put_env(Kind.WELCOME, j, "welcome", run, 0, "", -1, body))
 
     def _fallback_plan(self) -> int:
         st = self.rt.state

@@ -206,8 +206,7 @@ async def _consume(rt: AgentRuntime, queue: asyncio.Queue, log, flight: FlightLo
         if item is _STOP:
             return
         if budget is not None and isinstance(item[-1], bytes):
-            budget.release(len(item[-1]))
-            if dropped := budget.take_dropped():  # counted where the agent's refusals are
+            if dropped := budget.taken(len(item[-1])):  # counted where the agent's refusals are
                 rt.meter.rejected["inbox-full"] += dropped
         try:
             kind = item[0]

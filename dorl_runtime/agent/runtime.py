@@ -368,13 +368,14 @@ class AgentRuntime:
         self._put(key, payload)
 
     def put_env(self, kind: Kind, to: int, phase: str, run: int, epoch: int, view: str,
-                iteration: int, body: bytes) -> None:
-        """An enveloped message on agent `to`'s key for `phase`, metered as sent."""
+                iteration: int, body: bytes) -> int:
+        """An enveloped message on agent `to`'s key for `phase`, metered as sent; its bytes."""
         env = Envelope(self.keys.swarm, kind, self.name, self.incarnation, run, epoch, view, iteration, body)
         payload = env.encode()
         key = self.keys.epos(str(to), phase, self.name)
         self.meter.sent(key, phase, iteration, len(payload))
         self._put(key, payload)
+        return len(payload)
 
     def set_timer(self, token: tuple, delay: float) -> None:
         self._timers.add(token)

@@ -44,6 +44,12 @@ def _unpack(body: bytes, what: str) -> dict:
     return unpack_body(body, what, max_bin=64 << 20)
 
 
+def _raise_if_refused(obj: dict) -> None:
+    """A world reply that is a refusal (`refusal_body`) instead of what was asked."""
+    if "reason" in obj:
+        raise EnvelopeRejected("world-refused", str(obj.get("reason"))[:120])
+
+
 @dataclass(frozen=True, eq=False)
 class EpisodeStart:
     episode: int
@@ -128,8 +134,7 @@ class Readings:
     def from_body(cls, body: bytes) -> Readings:
         w = "readings"
         obj = _unpack(body, w)
-        if "reason" in obj:
-            raise EnvelopeRejected("world-refused", str(obj.get("reason"))[:120])
+        _raise_if_refused(obj)
         return cls(int_field(obj, "episode", w), int_field(obj, "t", w), array_field(obj, "values", w, "<f8"))
 
 
@@ -173,8 +178,7 @@ class Whereabouts:
     def from_body(cls, body: bytes) -> Whereabouts:
         w = "whereabouts"
         obj = _unpack(body, w)
-        if "reason" in obj:
-            raise EnvelopeRejected("world-refused", str(obj.get("reason"))[:120])
+        _raise_if_refused(obj)
         start = obj.get("start")
         if not isinstance(start, bytes):
             raise EnvelopeRejected("bad-body", f"{w}.start is not bytes")

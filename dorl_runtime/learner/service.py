@@ -456,8 +456,7 @@ async def _serve(service: LearnerService, keys: Keys, queue: asyncio.Queue, inbo
                 break
             kind = item[0]
             if kind in ("transition", "world"):
-                inbox.release(len(item[2]))
-                if dropped := inbox.take_dropped():
+                if dropped := inbox.taken(len(item[2])):
                     service.rejected["queue-full"] += dropped
             try:
                 if kind == "transition":

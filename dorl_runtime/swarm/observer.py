@@ -93,8 +93,7 @@ class SwarmObserver:
     async def _pump_reports(self) -> None:
         while True:
             key, payload = await self._samples.get()
-            self._budget.release(len(payload))
-            if dropped := self._budget.take_dropped():
+            if dropped := self._budget.taken(len(payload)):
                 self.refused["inbox-full"] += dropped
             try:
                 env = open_envelope(payload, self.keys.swarm)

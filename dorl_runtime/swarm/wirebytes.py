@@ -55,6 +55,19 @@ def tcp_sockets(port: int, netns: str | None = None) -> dict[str, tuple[int, int
     return parse_ss(res.stdout) if res.returncode == 0 else {}
 
 
+def sum_by_link(first: dict, last: dict, label: Callable) -> dict[str, dict[str, int]]:
+    """{label: bytes router → it, it → router, both} of (last − first) per counter, summed by
+    `label(counter key)`."""
+    out: dict[str, dict[str, int]] = {}
+    for key, (tx, rx) in last.items():
+        ftx, frx = first.get(key, (0, 0))
+        row = out.setdefault(label(key), {"router_to": 0, "to_router": 0, "total": 0})
+        row["router_to"] += tx - ftx
+        row["to_router"] += rx - frx
+        row["total"] += tx - ftx + rx - frx
+    return out
+
+
 def parse_owners(text: str) -> dict[str, int]:
     """{local address: pid} from `ss -tnpH` output (the process that holds each socket)."""
     out = {}
@@ -105,15 +118,7 @@ class TcpMeter:
                 self.links[peer] = label
 
     def by_link(self) -> dict[str, dict[str, int]]:
-        out: dict[str, dict[str, int]] = {}
-        for peer in self.last:
-            row = out.setdefault(self.links.get(peer, "other"), {"router_to": 0, "to_router": 0, "total": 0})
-            sent = self.last[peer][0] - self.first.get(peer, (0, 0))[0]
-            recv = self.last[peer][1] - self.first.get(peer, (0, 0))[1]
-            row["router_to"] += sent
-            row["to_router"] += recv
-            row["total"] += sent + recv
-        return out
+        return sum_by_link(self.first, self.last, lambda peer: self.links.get(peer, "other"))
 
     def total(self) -> tuple[int, int]:
         sent = sum(self.last[p][0] - self.first.get(p, (0, 0))[0] for p in self.last)
@@ -151,14 +156,7 @@ class LinkMeter:
         rx = sum(last[a][1] - self.first.get(a, (0, 0))[1] for a in last)
         out = {"source": "veth", "router_to_agents": tx, "agents_to_router": rx, "total": tx + rx}
         if self.label is not None:
-            by: dict[str, dict[str, int]] = {}
-            for a in last:
-                row = by.setdefault(self.label(a), {"router_to": 0, "to_router": 0, "total": 0})
-                sent, recv = last[a][0] - self.first.get(a, (0, 0))[0], last[a][1] - self.first.get(a, (0, 0))[1]
-                row["router_to"] += sent
-                row["to_router"] += recv
-                row["total"] += sent + recv
-            out["by_link"] = by
+            out["by_link"] = sum_by_link(self.first, last, self.label)
         return out
 
 

@@ -411,8 +411,7 @@ async def _serve(service: WorldService, keys: Keys, queue: asyncio.Queue, log,
             return
         kind = item[0]
         if budget is not None and kind in ("sense", "ctl"):
-            budget.release(len(item[1] if kind == "sense" else item[2]))
-            if dropped := budget.take_dropped():
+            if dropped := budget.taken(len(item[1] if kind == "sense" else item[2])):
                 service.rejected["inbox-full"] += dropped
         if kind == "sense":
             _answer(service, keys, item[1], item[2], log)
