@@ -61,10 +61,12 @@ class PlanConfig(_Section):
         0.25, ge=0, lt=1, description="Battery fraction a plan must leave unused (never spent)."
     )
     budget_floor: float = Field(
-        0.0, ge=0, lt=1,
+        0.60, ge=0, lt=1,
         description="Least battery fraction a plan's energy budget is drawn from (uniformly up to "
-        "1 − reserve); 0: from the cheapest trip, the original rule. 0.60 leaves the planners "
-        "about 30 % of the battery, the paper's band (issue 10; docs/results.md, calibration).",
+        "1 − reserve), and what Greedy spends. 0.60 leaves the planners about 30 % of the battery, "
+        "the paper's band, with energies within a few per cent across methods (issue 10; "
+        "docs/world-model.md, calibration). 0: the original rule (budgets from the cheapest trip, "
+        "Greedy hovering to the reserve), kept for the ablation.",
     )
 
     @model_validator(mode="after")
@@ -81,6 +83,13 @@ class RewardConfig(_Section):
     alpha1: float = Field(1.0, ge=0, description="Weight of mission efficiency.")
     alpha2: float = Field(1.0, ge=0, description="Weight of sensing accuracy.")
     alpha3: float = Field(1.0, ge=0, description="Weight of energy cost.")
+    credit: Literal["shared", "difference"] = Field(
+        "difference",
+        description="How a drone's reward credits it (env/metrics.drone_rewards): 'shared' = the "
+        "paper's literal r_u = Eff + Acc − E_u (kept for the ablation); 'difference' (default) = "
+        "U·(what the team's Eff + Acc gain from the drone's own plan) − E_u, so a drone is paid for "
+        "its own sensing, not 1/U of everyone's (docs/learning.md).",
+    )
 
 
 class EposSection(_Section):

@@ -82,7 +82,19 @@ def test_step_executes_the_selected_plans_against_the_truth():
     assert out.metrics.efficiency == pytest.approx((p * truth).sum() / truth.sum())
     eff_hat = (p * v_hat).sum() / v_hat.sum()
     acc_hat = 1 / np.sqrt(np.mean((p * v_hat - v_hat) ** 2))
-    assert out.rewards == pytest.approx(eff_hat + acc_hat - out.energy)
+    # the default credit: what the team's sensing gains from each drone's own plan, times U
+    U = len(acts)
+    for u in range(U):
+        q = p.ravel().copy()
+        np.subtract.at(q, cands[u].ones[picks[u]], 1)
+        q = q.reshape(p.shape)
+        without = (q * v_hat).sum() / v_hat.sum() + 1 / np.sqrt(np.mean((q * v_hat - v_hat) ** 2))
+        assert out.rewards[u] == pytest.approx(U * (eff_hat + acc_hat - without) - out.energy[u])
+    # the paper's literal reward: the team's Eff and Acc, each drone's own energy
+    shared = World(CFG.model_copy(update={"reward": CFG.reward.model_copy(update={"credit": "shared"})}),
+                   V, SequentialGreedySelector())
+    shared.reset(seed=2)
+    assert shared.step(acts).rewards == pytest.approx(eff_hat + acc_hat - out.energy)
     # drones land at their plans' destinations and leave from there next period
     assert list(w.stations) == list(out.dest)
     assert all(len(c) == 16 for c in cands)
@@ -121,6 +133,27 @@ def test_greedy_flies_to_the_best_predicted_reachable_cell():
     res = run_episode(w, "greedy", seed=0)
     s = summarise([res])
     assert 0 < s["efficiency"]["mean"] and s["energy"]["mean"] <= 0.75
+
+
+def test_greedy_spends_the_least_a_plan_may_and_the_original_rule_hovers_to_the_reserve():
+    # GIVEN one episode start, under the calibrated budgets and under the original rule
+    V = synthetic_values()
+    calibrated = World(CFG, V)
+    original = World(CFG.model_copy(update={"plans": CFG.plans.model_copy(update={"budget_floor": 0.0})}), V)
+    for w in (calibrated, original):
+        w.reset(seed=0)
+    least, most = greedy_execution(calibrated), greedy_execution(original)
+    minute = 60.0 * calibrated.power.hover_w / calibrated.power.battery_j
+    # THEN Greedy spends the floor (airtime is whole minutes: at most one minute below it) ...
+    floor = CFG.plans.budget_floor
+    assert floor > 0 and ((least.cost > floor - minute) & (least.cost <= floor + 1e-9)).all()
+    # ... the least any plan of the period may cost (plans draw from the floor up), while the
+    # original rule hovers to the reserve
+    book = calibrated.plans(np.zeros(CFG.drones, dtype=int))
+    assert (book.cost > floor - minute).all() and book.cost.mean() > least.cost.mean() + 0.05
+    assert (most.cost > 1 - CFG.plans.reserve - minute).all() and (most.cost > least.cost).all()
+    # the same cell either way: only how long it is sensed changes
+    assert [int(v[0]) for v in least.visits] == [int(v[0]) for v in most.visits]
 
 
 def test_world_refuses_a_testbed_of_the_wrong_shape():

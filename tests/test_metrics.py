@@ -31,8 +31,31 @@ def test_overall_and_rewards():
     m = metrics.period_metrics(P, V, np.array([0.2, 0.4]), w)
     assert m.overall == pytest.approx(10 / 8 + math.sqrt(0.4) - 0.3)
     assert m.battery_left == pytest.approx(0.7)
-    r = metrics.drone_rewards(P, V, np.array([0.2, 0.4]), RewardConfig(alpha3=2.0))
+    r = metrics.drone_rewards(P, V, np.array([0.2, 0.4]), RewardConfig(alpha3=2.0, credit="shared"))
     assert r == pytest.approx([10 / 8 + math.sqrt(0.4) - 0.4, 10 / 8 + math.sqrt(0.4) - 0.8])
+
+
+def test_difference_rewards_pay_each_drone_for_its_own_sensing():
+    # 3 cells × 1 slot: drone 0 senses cell 0 (V = 3), drone 1 cell 1 (V = 1), cell 2 (V = 2) unseen
+    V2 = np.array([[3.0], [1.0], [2.0]])
+    P2 = np.array([[1], [1], [0]])
+    own = [np.array([0]), np.array([1])]
+    w = RewardConfig(credit="difference")
+    r = metrics.drone_rewards(P2, V2, np.array([0.5, 0.5]), w, own)
+    team = 4 / 6 + math.sqrt(3 / 4)
+    # without drone 0: v = [0, 1, 0]; without drone 1: v = [3, 0, 0]
+    assert r[0] == pytest.approx(2 * (team - (1 / 6 + math.sqrt(3 / 13))) - 0.5)
+    assert r[1] == pytest.approx(2 * (team - (3 / 6 + math.sqrt(3 / 5))) - 0.5)
+    assert r[0] > r[1]  # the drone on the busier cell earns more, at the same energy
+    # Eff is additive over drones: with α2 = 0 the rewards' mean is exactly the team's Eq. 7
+    w0 = RewardConfig(alpha2=0.0, credit="difference")
+    r0 = metrics.drone_rewards(P2, V2, np.array([0.2, 0.6]), w0, own)
+    assert r0.mean() == pytest.approx(metrics.period_metrics(P2, V2, np.array([0.2, 0.6]), w0).overall)
+    # a drone process alone: its own plan and U, the same number
+    alone = metrics.drone_rewards(P2, V2, np.array([0.5]), w, [own[1]], drones=2)
+    assert alone == pytest.approx([r[1]])
+    with pytest.raises(ValueError, match="own plan"):
+        metrics.drone_rewards(P2, V2, np.array([0.5, 0.5]), w)
 
 
 def test_energy_per_station():

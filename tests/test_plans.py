@@ -139,7 +139,7 @@ def test_random_destinations_for_the_epos_baseline():
 
 def test_a_budget_floor_raises_every_plan_to_it_and_changes_nothing_else():
     # GIVEN the same drones and seed with the original rule and with budgets from 60 % up
-    base = ScenarioConfig(drones=9, plans={"per_group": 32})
+    base = ScenarioConfig(drones=9, plans={"per_group": 32, "budget_floor": 0.0})
     floored = ScenarioConfig(drones=9, plans={"per_group": 32, "budget_floor": 0.6})
     stations = np.arange(9) % base.stations
     a = PlanGenerator(base).generate(stations, np.random.default_rng(7))

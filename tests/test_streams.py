@@ -151,7 +151,7 @@ def test_greedy_plan_is_greedy_execution_row_by_row():
     for _ in range(3):  # later periods: drones spread over the stations, V̂ has moved
         ex = greedy_execution(w)
         for u in range(cfg.drones):
-            g = greedy_plan(w.grid, w.power, w.S, cfg.plans.reserve, w.prediction, int(w.stations[u]))
+            g = greedy_plan(w.grid, w.power, w.S, cfg.plans.reserve, w.prediction, int(w.stations[u]), cfg.plans.budget_floor)
             assert np.array_equal(g.ones, ex.ones[u]) and g.ones.dtype == np.int32
             assert g.cost == ex.cost[u] and g.dest == ex.dest[u] and np.array_equal(g.visits, ex.visits[u])
         w.execute(ex)

@@ -273,7 +273,8 @@ class DroneBrain:
         """The plan this drone flies: plan `selected` of its candidates, or its greedy plan."""
         d = self._decided()
         if d.action is None:
-            g = greedy_plan(self.grid, self.power, self.S, self.cfg.plans.reserve, self.predictor.current, self.station)
+            g = greedy_plan(self.grid, self.power, self.S, self.cfg.plans.reserve, self.predictor.current, self.station,
+                            self.cfg.plans.budget_floor)
             ones, cost, dest, visits = g.ones, g.cost, g.dest, g.visits
         else:
             if self._book is None:
@@ -331,7 +332,7 @@ class DroneBrain:
         agg = np.rint(counts).astype(np.int64).reshape(self.N, self.S)
         sensed = np.divide(totals[NS:], counts, out=np.zeros(NS), where=counts > 0).reshape(self.N, self.S)
         v_hat = self.predictor.current
-        reward = float(drone_rewards(agg, v_hat, np.array([f.cost]), self.cfg.reward)[0])
+        reward = float(drone_rewards(agg, v_hat, np.array([f.cost]), self.cfg.reward, [f.ones], self.U)[0])
         v_bar = threshold(v_hat, self.U, self.N)
         self.target = update_target(self.target, sensed, agg, v_bar)
         self.predictor.observe(sensed, agg)

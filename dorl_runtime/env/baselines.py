@@ -28,17 +28,22 @@ class GreedyPlan:
 
 
 def greedy_plan(
-    grid: Grid, power: PowerModel, slots: int, reserve: float, v_hat: np.ndarray, station: int
+    grid: Grid, power: PowerModel, slots: int, reserve: float, v_hat: np.ndarray, station: int,
+    budget_floor: float = 0.0,
 ) -> GreedyPlan:
-    """Greedy from `station`: fly to the one cell of highest predicted value it can reach, hover
-    there as long as the battery (less `reserve`) and the period of `slots` minutes allow, and
-    land at the station nearest that cell.
+    """Greedy from `station`: fly to the one cell of highest predicted value it can reach, sense
+    it, and land at the station nearest that cell.
+
+    How long it senses follows the plans' budget rule (`plans.budget_floor`): with a floor, the
+    least budget any plan may draw (that fraction of the battery, or the trip to the cell and one
+    sensing minute where that is more), so that Greedy, one cell and least travel, spends the
+    least energy of all methods, as in the paper (§6.2); with no floor (the original rule) as
+    long as the battery less `reserve` and the period allow.
 
     The value of a cell is V̂ (cells × slots) summed over the minutes the drone would sense it;
     ties go to the lower cell index.
     """
     g, pm, S = grid, power, slots
-    usable = (1.0 - reserve) * pm.battery_j
     cells = np.arange(g.cells)
     home = g.station_to_cell[g.nearest_station, cells]  # (N,) cell -> its nearest station
     csum = np.concatenate([np.zeros((g.cells, 1)), np.cumsum(v_hat, axis=1)], axis=1)
@@ -46,6 +51,13 @@ def greedy_plan(
     flight_s = (out_m + home) / pm.speed_mps
     leg0 = np.ceil(out_m / pm.speed_mps / 60.0 - 1e-9).astype(np.int64)
     leg1 = np.ceil(home / pm.speed_mps / 60.0 - 1e-9).astype(np.int64)
+
+    def joules(air_min: np.ndarray) -> np.ndarray:
+        return pm.flight_w * flight_s + pm.hover_w * (60.0 * air_min - flight_s)
+
+    usable = np.full(g.cells, (1.0 - reserve) * pm.battery_j)
+    if budget_floor > 0:
+        usable = np.minimum(usable, np.maximum(budget_floor * pm.battery_j, joules(leg0 + leg1 + 1)))
     air = np.floor((usable - pm.flight_w * flight_s + pm.hover_w * flight_s) / (60.0 * pm.hover_w) + 1e-9)
     air = np.minimum(air.astype(np.int64), S)
     hover = air - leg0 - leg1
@@ -54,8 +66,7 @@ def greedy_plan(
     value = np.where(hover >= 1, value, -np.inf)
     n = int(np.argmax(value))
     ones = (n * S + np.arange(leg0[n], leg0[n] + hover[n])).astype(np.int32)
-    joules = pm.flight_w * flight_s[n] + pm.hover_w * (60.0 * air[n] - flight_s[n])
-    return GreedyPlan(ones, float(joules / pm.battery_j), int(g.nearest_station[n]), np.array([n]))
+    return GreedyPlan(ones, float(joules(air[n])[n] / pm.battery_j), int(g.nearest_station[n]), np.array([n]))
 
 
 def greedy_execution(world: World) -> Execution:
@@ -66,7 +77,8 @@ def greedy_execution(world: World) -> Execution:
         station = int(station)
         if station not in plans:
             plans[station] = greedy_plan(
-                world.grid, world.power, world.S, world.cfg.plans.reserve, world.prediction, station
+                world.grid, world.power, world.S, world.cfg.plans.reserve, world.prediction, station,
+                world.cfg.plans.budget_floor,
             )
     rows = [plans[int(m)] for m in world.stations]
     return Execution(

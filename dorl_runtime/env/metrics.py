@@ -7,6 +7,7 @@ de-duplicated alternative.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -43,10 +44,42 @@ def overall(eff: float, acc: float, mean_energy: float, w: RewardConfig) -> floa
     return w.alpha1 * eff + w.alpha2 * acc - w.alpha3 * mean_energy
 
 
-def drone_rewards(p: np.ndarray, V: np.ndarray, energy: np.ndarray, w: RewardConfig) -> np.ndarray:
-    """r_u = α1·Eff + α2·Acc − α3·E_u (§5.1): the team's Eff and Acc, each drone's own energy."""
+def drone_rewards(
+    p: np.ndarray, V: np.ndarray, energy: np.ndarray, w: RewardConfig,
+    own: Sequence[np.ndarray] | None = None, drones: int | None = None,
+) -> np.ndarray:
+    """Each drone's reward for one period, by `w.credit`:
+
+    'shared' (§5.1, the paper's literal reward): r_u = α1·Eff + α2·Acc − α3·E_u, the team's Eff
+    and Acc, each drone's own energy;
+    'difference': r_u = U·[S(p) − S(p − p_u)] − α3·E_u with S = α1·Eff + α2·Acc, what the team's
+    sensing gains from drone u's plan p_u (the difference reward), scaled so that the mean over
+    drones is the team's Eq. 7 when S is additive (Eff is, exactly).
+
+    `own[u]` are drone u's flat sensed indices n·S + s, one per entry of `energy`; needed for
+    'difference'. `drones` is U (default: one per entry of `energy`): a drone process computes
+    its own reward alone, from the swarm's aggregate and its own plan, nothing else.
+    """
+    energy = np.asarray(energy, dtype=np.float64)
     eff, acc = efficiency(p, V), accuracy(p, V)
-    return w.alpha1 * eff + w.alpha2 * acc - w.alpha3 * np.asarray(energy, dtype=np.float64)
+    if w.credit == "shared":
+        return w.alpha1 * eff + w.alpha2 * acc - w.alpha3 * energy
+    if own is None or len(own) != energy.size:
+        raise ValueError(f"difference rewards need each drone's own plan ({energy.size}), got "
+                         f"{'none' if own is None else len(own)}")
+    team = w.alpha1 * eff + w.alpha2 * _finite(acc)
+    flat = p.reshape(-1)
+    out = np.empty(energy.size)
+    for u, idx in enumerate(own):
+        without = flat.copy()
+        np.subtract.at(without, np.asarray(idx, dtype=np.int64), 1)
+        q = without.reshape(p.shape)
+        out[u] = team - (w.alpha1 * efficiency(q, V) + w.alpha2 * _finite(accuracy(q, V)))
+    return (energy.size if drones is None else drones) * out - w.alpha3 * energy
+
+
+def _finite(acc: float) -> float:
+    return acc if np.isfinite(acc) else 0.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -199,7 +199,7 @@ class World:
         energy = np.asarray(plans.cost, dtype=np.float64)
         v_hat = self.predictor.current
         metrics = period_metrics(agg, V, energy, self.cfg.reward)
-        rewards = drone_rewards(agg, v_hat, energy, self.cfg.reward)
+        rewards = drone_rewards(agg, v_hat, energy, self.cfg.reward, plans.ones)
         v_bar = threshold(v_hat, self.U, self.N)
         self.target = update_target(self.target, V, agg, v_bar)
         self.predictor.observe(V, agg)
