@@ -37,6 +37,9 @@ def _nth_long(seed, n):
 def test_batched_draws_equal_scalar_draws():
     a, b = JavaRandom(9), JavaRandom(9)
     assert a.random(300).tolist() == [b.next_double() for _ in range(300)]
+    for n in range(12):  # the few draws of a tie-break take a scalar path
+        got = a.random(n)
+        assert got.dtype == np.float64 and got.tolist() == [b.next_double() for _ in range(n)]
     bank = JavaRandomBank([3, 4, 5])
     singles = [JavaRandom(s) for s in (3, 4, 5)]
     u = bank.draws(np.array([0, 2]), np.array([4, 2]))

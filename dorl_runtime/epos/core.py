@@ -23,6 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from dorl_runtime.epos.costs import GlobalCost, local_costs
+from dorl_runtime.epos.decision import SparseDecider
 from dorl_runtime.epos.kernels import (
     PlanBatch, Responses, StopRule, Weights, accept_children, accepted_children, children_objective,
     plan_objective, reservoir_argmin, subtree_response,
@@ -66,6 +67,9 @@ class EposAgent:
         self._model = model
         self._rng = rng
         self._batch = PlanBatch.single(plans, local_costs(config.local_cost, plans.costs), model)
+        # integer arithmetic on sparse plans: the same decisions, incremental over the plans'
+        # non-zeros (`decision.py`); None, or after a peer's vector it cannot take: the kernels
+        self._fast = SparseDecider.build(plans, self._batch, model)
         self._weights = Weights.of([float(alpha)], [float(beta)])
         self.run = int(run)
         self.epoch = int(epoch)
@@ -174,12 +178,15 @@ class EposAgent:
         self._inbox = {}
         if self._fresh:
             self._subtree = self._n = 1 + sum(m.subtree_size for m in msgs)
+        # G, then each child's response: what this decision reads from its peers
+        rows = np.array([self._global.vec, *(m.response for m in msgs)]) if msgs else self._global.vec[None]
+        if self._fast is not None and not self._fast.load(rows, self._prev_held):
+            self._fast = None  # a vector the exact-integer arithmetic cannot take: the kernels, for good
         if msgs:
-            self._choose_children(msgs)
+            self._choose_children(msgs, rows)
         if not (self._fresh and self._warm and self.selected >= 0):
             self._choose_plan()  # a warm view's first iteration re-sends the kept plans instead
-        sent = subtree_response(self._batch, np.array([self.selected]), self._agg)
-        response, (dsum, dsq) = sent.vec[0], sent.local[0].tolist()
+        response, dsum, dsq = self._respond()
         if self.view.is_root:
             final = self._stop.is_final(self.iteration, response)
             down = Down(self.run, self.epoch, self.iteration, self.id, self._n, True, final, response, dsum, dsq)
@@ -192,8 +199,19 @@ class EposAgent:
         self._arm(out)
         self._replay(out)
 
-    def _choose_children(self, msgs: list[Up]) -> None:
-        new = Responses(np.stack([m.response for m in msgs])[None], np.array([[(m.dsum, m.dsq) for m in msgs]]))
+    def _choose_children(self, msgs: list[Up], rows: np.ndarray) -> None:
+        new_local = np.array([(m.dsum, m.dsq) for m in msgs])
+        fast = self._fast
+        if fast is not None:
+            prev = self._prev_held
+            if self._fresh:
+                choice = (1 << len(msgs)) - 1  # nothing held yet: every child's response is taken
+            else:
+                obj = fast.children(prev.local, new_local, self._global.local, float(self._n), self._weights)
+                choice = reservoir_argmin(obj, self._rng)
+            self._held, self._agg, self._approvals = fast.accept(choice, prev, rows, new_local)
+            return
+        new = Responses(rows[1:][None], new_local[None])
         if self._fresh:
             take = np.ones((1, len(msgs)), dtype=bool)
             prev = new  # nothing held yet: every child's response is taken
@@ -206,9 +224,22 @@ class EposAgent:
         self._held, self._agg = accept_children(take, prev, new)
 
     def _choose_plan(self) -> None:
+        if self._fast is not None:
+            obj = self._fast.plan(self._prev_sel, self._global.local, self._prev_agg, self._agg, float(self._n),
+                                  self._weights)
+            self.selected = reservoir_argmin(obj, self._rng)
+            return
         obj = plan_objective(self._model, self._batch, self._global, np.array([self._prev_sel]), self._prev_agg,
                              self._agg, np.array([float(self._n)]), self._weights)
         self.selected = reservoir_argmin(obj[0], self._rng)
+
+    def _respond(self) -> tuple[np.ndarray, float, float]:
+        """This subtree's response (A plus the chosen plan) with its local-cost sums."""
+        if self._fast is not None:
+            return self._fast.respond(self._agg, self.selected)
+        sent = subtree_response(self._batch, np.array([self.selected]), self._agg)
+        dsum, dsq = sent.local[0].tolist()
+        return sent.vec[0], dsum, dsq
 
     def _go_down(self, msg: Down, out: list[Effect]) -> None:
         self._disarm(out)

@@ -14,7 +14,8 @@ Every function takes a leading batch axis of agents (an agent core passes a batc
 fast path a whole depth of the tree) and reduces only trailing axes, so each agent's numbers are
 the same bits whichever path computed them; this is what lets the fast path be proven equal to
 the cores rather than merely close. `fast_sparse.py` re-associates the same sums for integer
-problems (where every re-association is exact) and takes its local-cost arithmetic from here.
+problems (where every re-association is exact) and takes its local-cost arithmetic from here;
+`decision.py` does the same for one agent core's decision.
 """
 
 from __future__ import annotations
@@ -32,13 +33,56 @@ from dorl_runtime.epos.problem import EposConfig
 from dorl_runtime.epos.rng import JavaRandomBank, next_double_from
 
 
-def reservoir_argmin(values: np.ndarray, rng) -> int:
+def reservoir_argmin(values: np.ndarray | list[float], rng) -> int:
     """I-EPOS's argmin (`rng.random(n)` gives n uniform doubles, e.g. a `JavaRandom`): scan in order, keep the first minimum, and on the r-th tie with the
     current minimum draw u and switch to it when u ≤ 1/(r+1) (uniform among ties).
 
     Draws happen for ties with *every* running minimum, also ones later beaten, exactly as in the
     reference scan, so the generator's stream stays in step with it. Non-finite values never tie.
+    An agent's few dozen candidates are scanned in plain Python (a third of the array version's
+    cost); longer rows take the array version. Both draw and pick the same.
     """
+    if isinstance(values, list):
+        return _scan_argmin(values, rng)
+    if values.size <= _LIST_SCAN:
+        return _scan_argmin(values.tolist(), rng)
+    return _vector_argmin(values, rng)
+
+
+_LIST_SCAN = 256  # up to this many candidates the plain scan beats a dozen array operations
+_INF = float("inf")
+
+
+def _scan_argmin(row: list[float], rng) -> int:
+    """`reservoir_argmin` of a list: the reference's scan itself. With a generator that draws one
+    double at a time (`JavaRandom.next_double`) each tie draws as the scan meets it; with any
+    other, one pass counts the ties and a second replays the scan on that many draws."""
+    draw = getattr(rng, "next_double", None)
+    if draw is None:
+        ties = 0
+        best = _INF
+        for c in row:
+            if c < best:
+                best = c
+            elif c == best and -_INF < c < _INF:  # NaN compares False; ±inf never ties
+                ties += 1
+        u = iter(rng.random(ties).tolist() if ties else ())
+        draw = u.__next__
+    best, pick, n_opt = _INF, -1, 0
+    for i, c in enumerate(row):
+        if c < best:
+            best, pick, n_opt = c, i, 1
+        elif c == best and -_INF < c < _INF:
+            n_opt += 1
+            if draw() <= 1.0 / n_opt:
+                pick = i
+    if not -_INF < best < _INF and not any(-_INF < c < _INF for c in row):
+        raise ValueError("no candidate has a finite cost")  # (no finite value: nothing was drawn)
+    return pick
+
+
+def _vector_argmin(values: np.ndarray, rng) -> int:
+    """`reservoir_argmin` in array operations."""
     v = np.where(np.isnan(values), np.inf, values)
     if not np.isfinite(v).any():
         raise ValueError("no candidate has a finite cost")

@@ -16,6 +16,7 @@ _ADD = 0xB
 _MASK = (1 << 48) - 1
 _DOUBLE_UNIT = 1.0 / (1 << 53)
 _CHUNK = 128  # draws per vectorised batch; ties rarely need more
+_SCALAR_DRAWS = 8  # up to this many draws, plain integer arithmetic beats the array version
 _U_MASK, _U21, _U22, _U27 = np.uint64(_MASK), np.uint64(21), np.uint64(22), np.uint64(27)
 
 
@@ -85,6 +86,8 @@ class JavaRandom:
 
     def random(self, n: int) -> np.ndarray:
         """n successive `nextDouble()` values, identical to n scalar calls."""
+        if n <= _SCALAR_DRAWS:  # the few draws of a tie-break: scalar calls cost a tenth
+            return np.array([self.next_double() for _ in range(n)], dtype=np.float64)
         out = np.empty(n, dtype=np.float64)
         done = 0
         while done < n:
