@@ -33,8 +33,9 @@ from dorl_runtime.epos.engine import run_cores  # noqa: E402
 from dorl_runtime.epos.problem import EposConfig  # noqa: E402
 from dorl_runtime.epos.tree import depth_levels  # noqa: E402
 from dorl_runtime.logs import configure_logging  # noqa: E402
-from dorl_runtime.swarm.children import Children  # noqa: E402
+from dorl_runtime.swarm.children import Children, dorl_command  # noqa: E402
 from dorl_runtime.swarm.orchestrator import Swarm  # noqa: E402
+from dorl_runtime.swarm.processes import free_port  # noqa: E402
 from dorl_runtime.swarm.spec import SwarmSpec  # noqa: E402
 from dorl_runtime.swarm.synthetic import write_synthetic_dataset  # noqa: E402
 
@@ -45,7 +46,8 @@ def _echo(endpoint: str, user: str, password: str) -> None:
     async def main():
         loop = asyncio.get_running_loop()
         q: asyncio.Queue = asyncio.Queue()
-        opts = ZenohOptions(mode="client", connect=(endpoint,), credentials=Credentials(user, password))
+        creds = Credentials(user, password) if user else None
+        opts = ZenohOptions(mode="client", connect=(endpoint,), credentials=creds)
         with open_session(opts) as s:
             sub = s.declare_subscriber(
                 "dorl/bench/ping", lambda smp: loop.call_soon_threadsafe(q.put_nowait, bytes(smp.payload.to_bytes())))
@@ -62,23 +64,44 @@ def _echo(endpoint: str, user: str, password: str) -> None:
     asyncio.run(main())
 
 
-async def one_hop_s(sw: Swarm, rounds: int = 300) -> float:
-    """Median one-way time agent → router → agent (half a ping-pong between two processes)."""
-    endpoint = f"tcp/127.0.0.1:{sw.port}"
+async def one_hop_s(rounds: int = 300) -> float:
+    """Median one-way time agent → router → agent (half a ping-pong between two processes), through
+    a router of its own beside the swarm's: the swarm's router enforces roles, under which no
+    process may use a key outside the swarm's protocol (benchmarks/bench_acl.py measures what the
+    access control adds to a hop: nothing above the noise at 16 agents, 1.29× at 64)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     kids = Children()
-    echo = kids.spawn("echo", [sys.executable, __file__, "--echo", endpoint, sw.creds.user, sw.creds.password],
-                      env=dict(os.environ), stdout=subprocess.PIPE)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DORL_ZENOH_")}
+    router = kids.spawn("router", dorl_command("router", "--listen", endpoint), env=env, stdout=subprocess.PIPE)
     try:
+        if not router.proc.stdout.readline().startswith(b"dorl-router ready"):
+            raise RuntimeError("the benchmark's router did not start")
+        echo = kids.spawn("echo", [sys.executable, __file__, "--echo", endpoint, "", ""], env=env,
+                          stdout=subprocess.PIPE)
         assert echo.proc.stdout.readline().startswith(b"ready")
         loop = asyncio.get_running_loop()
         q: asyncio.Queue = asyncio.Queue()
-        opts = ZenohOptions(mode="client", connect=(endpoint,), credentials=sw.creds)
+        opts = ZenohOptions(mode="client", connect=(endpoint,))
         with open_session(opts) as s:
             sub = s.declare_subscriber(
                 "dorl/bench/pong", lambda smp: loop.call_soon_threadsafe(q.put_nowait, bytes(smp.payload.to_bytes())))
             try:
                 rtts = []
                 payload = b"x" * 300  # about one EPOS message
+                # the echo's subscription reaches the router asynchronously after its "ready": ping
+                # until the first pong comes back, then measure
+                for _ in range(100):
+                    s.put("dorl/bench/ping", payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                    try:
+                        async with asyncio.timeout(0.1):
+                            await q.get()
+                        break
+                    except TimeoutError:
+                        continue
+                else:
+                    raise RuntimeError("the echo process never answered a ping within 10 s")
+                while not q.empty():  # late pongs of the probes
+                    q.get_nowait()
                 for i in range(rounds + 20):
                     t0 = time.perf_counter()
                     s.put("dorl/bench/ping", payload, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -134,7 +157,7 @@ async def bench(agents: int, iterations: int, dataset: Path) -> dict:
     spec = SwarmSpec(str(dataset), list(range(agents)), cfg, ready_timeout_s=600, run_timeout_s=600)
     async with Swarm(spec) as sw:
         out["bring_up_s"] = time.perf_counter() - t0
-        hop = await one_hop_s(sw)
+        hop = await one_hop_s()
         tree = [await sw.run() for _ in range(2)][-1]  # the first run warms caches
         out["rss_mb"] = [rss_mb(c.pid) for c in sw.children.all() if c.name.startswith("agent-") and c.alive()]
         out["router_rss_mb"] = rss_mb(sw.children["router"].pid)
