@@ -29,7 +29,7 @@ class GreedyPlan:
 
 def greedy_plan(
     grid: Grid, power: PowerModel, slots: int, reserve: float, v_hat: np.ndarray, station: int,
-    budget_floor: float = 0.0,
+    budget_floor: float,
 ) -> GreedyPlan:
     """Greedy from `station`: fly to the one cell of highest predicted value it can reach, sense
     it, and land at the station nearest that cell.
@@ -52,12 +52,12 @@ def greedy_plan(
     leg0 = np.ceil(out_m / pm.speed_mps / 60.0 - 1e-9).astype(np.int64)
     leg1 = np.ceil(home / pm.speed_mps / 60.0 - 1e-9).astype(np.int64)
 
-    def joules(air_min: np.ndarray) -> np.ndarray:
-        return pm.flight_w * flight_s + pm.hover_w * (60.0 * air_min - flight_s)
+    def joules(air_min, fly_s):
+        return pm.flight_w * fly_s + pm.hover_w * (60.0 * air_min - fly_s)
 
     usable = np.full(g.cells, (1.0 - reserve) * pm.battery_j)
     if budget_floor > 0:
-        usable = np.minimum(usable, np.maximum(budget_floor * pm.battery_j, joules(leg0 + leg1 + 1)))
+        usable = np.minimum(usable, np.maximum(budget_floor * pm.battery_j, joules(leg0 + leg1 + 1, flight_s)))
     air = np.floor((usable - pm.flight_w * flight_s + pm.hover_w * flight_s) / (60.0 * pm.hover_w) + 1e-9)
     air = np.minimum(air.astype(np.int64), S)
     hover = air - leg0 - leg1
@@ -66,7 +66,8 @@ def greedy_plan(
     value = np.where(hover >= 1, value, -np.inf)
     n = int(np.argmax(value))
     ones = (n * S + np.arange(leg0[n], leg0[n] + hover[n])).astype(np.int32)
-    return GreedyPlan(ones, float(joules(air[n])[n] / pm.battery_j), int(g.nearest_station[n]), np.array([n]))
+    cost = joules(air[n], flight_s[n]) / pm.battery_j
+    return GreedyPlan(ones, float(cost), int(g.nearest_station[n]), np.array([n]))
 
 
 def greedy_execution(world: World) -> Execution:
