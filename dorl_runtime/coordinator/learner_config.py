@@ -92,7 +92,8 @@ class LearnerConfig(BaseModel):
         "individual",
         description="'individual': drone u learns from its own r_u = Eff + Acc − E_u (§5.1, SPEC §4); "
         "'team': every drone learns from the mean over drones, Eff + Acc − mean_u E_u, the objective "
-        "of Eq. 7 (where a drone's own energy weighs 1/U, not 1).",
+        "of Eq. 7 (where a drone's own energy weighs 1/U, not 1). Either applies to the rewards the "
+        "world computes, whose credit is the scenario's `reward.credit`.",
     )
 
     # -- networks -------------------------------------------------------------------------
