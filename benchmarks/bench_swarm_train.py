@@ -310,7 +310,7 @@ def print_breakdown(records: list[dict], batch: int) -> None:
                     cells.append(f"{_f(m.get(k))} ({_f(s.get(k))})")
             print(f"| {r['code']} | {r['mode']} | " + " | ".join(cells) + " |")
     print("\n4. the learner, seconds per episode learned (its log's update lines, summed ÷ episodes); weights: "
-          "learner's version report → last drone's install report (report's weights_latency)")
+          "first report of a version → last drone's install report (report's weights_latency)")
     print("| code | run | updates | " + " | ".join(k[:-2] for k in LEARNER_STEPS) +
           " | update total | weights latency mean / max s |")
     print("|---|---|---|" + "---|" * (len(LEARNER_STEPS) + 2))

@@ -92,3 +92,13 @@ def test_swarm_train_refuses_bad_options_before_starting(tmp_path):
     proc = dorl("swarm", "train", "--set", "grid.rows=5", "--out", str(tmp_path / "x"), check=False)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert not processes_mentioning(str(tmp_path)), "nothing was started"
+
+
+def test_weights_latency_dates_a_version_by_its_first_report_heard():
+    from dorl_runtime.swarm.train import install_waits
+    # version 1: the learner's report came first; version 2: drone 0's install overtook it
+    published = {0: 0.0, 1: 10.0, 2: 20.5}
+    installed = {0: {0: 0.1, 1: 0.2}, 1: {0: 10.2, 1: 10.3}, 2: {0: 20.0, 1: 20.4}, 3: {0: 30.0}}
+    waits = install_waits(published, installed, [0, 1])
+    assert waits == pytest.approx([0.3, 0.4]), "version 0 is the start; version 3 is not everywhere yet"
+    assert all(w >= 0 for w in waits)

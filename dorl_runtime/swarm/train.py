@@ -170,6 +170,18 @@ class TrainingProcesses(SwarmProcesses):
         return "learner" if link == self.learner_link_id else "drones"
 
 
+def install_waits(published_at: dict[int, float], installed_at: dict[int, dict[int, float]],
+                  drones: list[int]) -> list[float]:
+    """For each version past 0 that every drone installed: the last install's time less the first
+    time the version was heard of (the learner's report or an install that overtook it)."""
+    waits = []
+    for v, t in sorted(published_at.items()):
+        got = installed_at.get(v, {})
+        if v > 0 and all(d in got for d in drones):
+            waits.append(max(got[d] for d in drones) - min(t, *got.values()))
+    return waits
+
+
 class LearningTracker:
     """Which weights version the learner published last and which one every drone holds, from
     the learner's reports (learn/report) and the drones' (`{"ev": "weights", "version"}`); and,
@@ -272,14 +284,15 @@ class LearningTracker:
         self.done = self.done or body["ev"] == "done"
 
     def weights_latency(self, drones: list[int]) -> dict[str, Any]:
-        """Seconds from the learner's report of a new version to the last drone's report that it
-        installed it, over the versions every drone installed (both reports heard here, on one
-        clock; version 0, the start, excluded)."""
-        waits = [max(self.installed_at[v][d] for d in drones) - t for v, t in sorted(self.published_at.items())
-                 if v > 0 and all(d in self.installed_at.get(v, {}) for d in drones)]
+        """Seconds from the orchestrator first hearing of a new version to the last drone's report
+        that it installed it, over the versions every drone installed (all reports heard here, on
+        one clock; version 0, the start, excluded). The learner's report and the weights travel by
+        different routes, so a drone's install report can overtake the learner's: the version is
+        then dated by the first install heard."""
+        waits = install_waits(self.published_at, self.installed_at, drones)
         return {"versions": len(waits), "mean_s": float(np.mean(waits)) if waits else None,
                 "max_s": float(np.max(waits)) if waits else None,
-                "counted": "learner's version report → the last drone's install report, at the orchestrator"}
+                "counted": "first report of the version (learner's or a drone's) → the last drone's install report, at the orchestrator"}
 
     def lost_with_learner(self) -> int:
         """Transitions a replaced (killed) incarnation had received, of episodes no incarnation
