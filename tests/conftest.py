@@ -50,6 +50,10 @@ MODULE_GROUPS = {
 def _group(item: pytest.Item) -> str | None:
     name = item.path.name
     base = item.nodeid.split("[", 1)[0]
+    if item.get_closest_marker("starts_no_swarm") is not None:
+        # a swarm module's check of what is refused before anything starts, or of its logic in
+        # memory: nothing on a lease, so it runs beside the rest and off the swarm lane
+        return name.removesuffix(".py") if name in MODULE_GROUPS else None
     if name in SWARM_MODULES or any(base.endswith(t) for t in SWARM_TESTS):
         return SWARM_GROUP
     if name in MODULE_GROUPS:
@@ -75,3 +79,23 @@ def _work_in_a_temporary_folder(tmp_path_factory: pytest.TempPathFactory):
         yield
     finally:
         os.chdir(before)
+
+
+# `dorl train` on the small scenario the swarm-training tests compare against (3 drones, 2 periods,
+# 4 episodes, seed 0, a tiny learner): run once per worker, read by every test that checks a
+# swarm learns what `dorl train` learns. The tests only read it.
+REFERENCE_SCENARIO = ("--periods", "2", "--seed", "0")
+REFERENCE_LEARNER = ("--set", "learner.envs=2", "--set", "learner.workers=0", "--set", "learner.eval_interval=2",
+                     "--set", "learner.eval_episodes=2", "--set", "learner.hidden=8", "--set", "learner.epochs=1")
+
+
+@pytest.fixture(scope="session")
+def dorl_train_reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The run folder of `dorl train --drones 3 --episodes 4` on REFERENCE_SCENARIO and
+    REFERENCE_LEARNER."""
+    from cli_helpers import dorl
+
+    out = tmp_path_factory.mktemp("dorl-train-reference") / "train"
+    dorl("train", "--drones", "3", "--episodes", "4", "--out", str(out), "--no-progress",
+         *REFERENCE_SCENARIO, *REFERENCE_LEARNER)
+    return out

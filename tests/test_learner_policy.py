@@ -124,3 +124,13 @@ def test_numpy_policy_module_does_not_import_torch():
     code = ("import sys, dorl_runtime.policy.numpy_policy, dorl_runtime.methods.registry; "
             "sys.exit(1 if 'torch' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0, "agents must run the policy without torch"
+
+
+def test_the_swarm_orchestrators_do_not_import_torch():
+    # `swarm train` and `swarm fly` only start processes; the learner imports torch, they need not
+    # (2 s of CPU per command otherwise)
+    code = ("import sys, dorl_runtime.cli.swarm_train, dorl_runtime.cli.swarm_fly, dorl_runtime.cli.train, "
+            "dorl_runtime.swarm.train, dorl_runtime.swarm.fly, dorl_runtime.coordinator.learner_config; "
+            "from dorl_runtime.coordinator.learner_config import CHECKPOINT_FILE; "
+            "sys.exit(1 if 'torch' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

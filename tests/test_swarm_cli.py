@@ -78,6 +78,7 @@ def test_swarm_up_json(tmp_path):
         (["--faults", "/nonexistent.toml"], "cannot read fault plan"),
     ],
 )
+@pytest.mark.starts_no_swarm
 def test_swarm_up_refuses_bad_input(tmp_path, args, words):
     ds = write_synthetic_dataset(tmp_path / "ds", agents=2, plans=2, dim=8)
     argv = ["swarm", "up"] + (args if "--dataset" in args else ["--dataset", str(ds)] + args)
@@ -166,6 +167,7 @@ BAD_CASES = ["malformed", "binary", "plans 0", "no --target", "missing --target"
              "short target", "log dir", "seed", "lease 0", "run timeout 0", "run timeout -5", "ready timeout nan"]
 
 
+@pytest.mark.starts_no_swarm
 @pytest.mark.parametrize("case", BAD_CASES)
 def test_swarm_up_checks_inputs_before_starting_anything(tmp_path, case):
     args, words = _bad_datasets(tmp_path)[case]
@@ -178,6 +180,7 @@ def test_swarm_up_checks_inputs_before_starting_anything(tmp_path, case):
     assert time.monotonic() - t0 < 20
 
 
+@pytest.mark.starts_no_swarm
 def test_fault_plans_that_would_be_dropped_or_are_not_text(tmp_path):
     ds = write_synthetic_dataset(tmp_path / "ds", agents=2, plans=2, dim=8)
     late = tmp_path / "late.toml"
@@ -190,6 +193,7 @@ def test_fault_plans_that_would_be_dropped_or_are_not_text(tmp_path):
     assert res.returncode == 2 and f"{binary}: not UTF-8 text" in res.stderr, res.stderr
 
 
+@pytest.mark.starts_no_swarm
 def test_swarm_run_checks_its_numbers_first():
     # a router that is not there: the checks come before any connection is tried
     for args, words in [(["--run-timeout", "0"], "--run-timeout 0.0"), (["--seed", str(-2**63 - 1)], "--seed"),

@@ -93,6 +93,7 @@ def _option(argv: list[str], name: str) -> str | None:
     return argv[argv.index(name) + 1] if name in argv else None
 
 
+@pytest.mark.starts_no_swarm
 def test_deploy_has_the_expected_roles():
     roles = {f: {_role(c) for w, c in deploy_commands() if _flavour(w) == f} for f in ("epos", "fly", "train")}
     assert {"router", "agent", "run"} <= roles["epos"], "the EPOS-dataset swarm: router, agents, a `swarm run` trigger"
@@ -100,6 +101,7 @@ def test_deploy_has_the_expected_roles():
     assert {"learner", "world", "drone", "fly"} <= roles["train"], "the training swarm: the learner too"
 
 
+@pytest.mark.starts_no_swarm
 @pytest.mark.parametrize("where, argv", deploy_commands(), ids=lambda v: v if isinstance(v, str) else " ".join(v[:4]))
 def test_every_deploy_command_line_is_accepted(where, argv):
     from dorl_runtime.agent.command_line import standalone_parser
@@ -112,6 +114,7 @@ def test_every_deploy_command_line_is_accepted(where, argv):
     assert callable(args.func)
 
 
+@pytest.mark.starts_no_swarm
 def test_the_drones_fly_the_policy_the_image_ships():
     # the Dockerfile checks one path at build time; every drone must name exactly that one
     checked = re.findall(r"^RUN test -f (\S+)$", (DEPLOY / "Dockerfile").read_text(), re.M)
@@ -129,6 +132,7 @@ def test_the_drones_fly_the_policy_the_image_ships():
     assert shipped_checkpoint("do-rl").is_file()
 
 
+@pytest.mark.starts_no_swarm
 @pytest.mark.parametrize("flavour", ["compose.fly.yaml", "k8s/fly/", "k8s/train/"])
 def test_a_flying_swarm_agrees_on_its_swarm_and_drones(flavour):
     cmds = [c for w, c in deploy_commands() if w.startswith(flavour) and _role(c) != "router"]
@@ -146,6 +150,7 @@ def test_a_flying_swarm_agrees_on_its_swarm_and_drones(flavour):
     assert replicas and {f"drones={r}" for r in replicas} == drones, f"{flavour}: {replicas} drone replicas"
 
 
+@pytest.mark.starts_no_swarm
 def test_episode_numbers_of_a_remote_fly():
     now = 1_760_000_000_000  # a Unix time in milliseconds
     for e, t, phase in [(0, 0, 0), (3, 7, 1), (now, 9_999, 1)]:
@@ -157,6 +162,7 @@ def test_episode_numbers_of_a_remote_fly():
     assert first_episode(None, behind, now) == now + 6, "above the last episode a drone flew"
 
 
+@pytest.mark.starts_no_swarm
 def test_remote_fly_refuses_local_options_before_connecting():
     base = ["swarm", "fly", "--connect", "tcp/127.0.0.1:1", "--swarm", "s"]
     for extra, says in [(["--policy", "x.npz"], "--policy"), (["--testbed", "sparse"], "--testbed"),

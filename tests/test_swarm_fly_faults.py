@@ -155,11 +155,13 @@ def test_a_drone_frozen_past_its_lease_is_out_like_a_killed_one(tmp_path):
     ({"action": "freeze", "at_s": 1, "agents": ["world"]}, "freeze of the world needs duration_s"),
     ({"action": "kill", "at_s": 1, "agents": ["moon"]}, "\"root\" or \"world\""),
 ])
+@pytest.mark.starts_no_swarm
 def test_bad_flying_plans_name_the_fault_and_the_field(fault, says):
     with pytest.raises(FaultPlanError, match=f"fault #1: .*{says}"):
         parse_plan({"fault": [fault]}, list(range(DRONES)), flying=True)
 
 
+@pytest.mark.starts_no_swarm
 def test_swarm_up_plans_refuse_the_flying_fields():
     with pytest.raises(FaultPlanError, match="at_period and episode time a `swarm fly` fault"):
         parse_plan({"fault": [{"action": "kill", "episode": 0, "at_period": 1, "agents": [1]}]}, [0, 1, 2])
@@ -167,6 +169,7 @@ def test_swarm_up_plans_refuse_the_flying_fields():
         parse_plan({"fault": [{"action": "kill", "at_s": 1, "agents": ["world"]}]}, [0, 1, 2])
 
 
+@pytest.mark.starts_no_swarm
 def test_a_flying_plan_is_seeded_and_checked_against_the_episodes_and_periods():
     data = {"seed": 4, "fault": [
         {"action": "kill", "at_period": 1, "random": 2},
@@ -185,6 +188,7 @@ def test_a_flying_plan_is_seeded_and_checked_against_the_episodes_and_periods():
         check_fly_plan(plan, episodes=3, periods=1)
 
 
+@pytest.mark.starts_no_swarm
 def test_the_command_line_refuses_a_plan_past_the_flight_before_starting_anything(tmp_path):
     plan = tmp_path / "late.toml"
     plan.write_text('[[fault]]\naction = "kill"\nepisode = 2\nat_period = 0\nagents = [1]\n')

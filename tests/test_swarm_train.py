@@ -17,9 +17,7 @@ from dorl_runtime.coordinator.trainer import TIMING_COLUMNS
 
 pytestmark = pytest.mark.timeout(400)
 
-SCENARIO = ["--periods", "2", "--seed", "0"]
-LEARNER = ["--set", "learner.envs=2", "--set", "learner.workers=0", "--set", "learner.eval_interval=2",
-           "--set", "learner.eval_episodes=2", "--set", "learner.hidden=8", "--set", "learner.epochs=1"]
+from conftest import REFERENCE_LEARNER as LEARNER, REFERENCE_SCENARIO as SCENARIO
 
 
 def swarm_train(out, *extra: str) -> dict:
@@ -33,20 +31,19 @@ def rows(path) -> list[dict]:
         return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in csv.DictReader(f)]
 
 
-def test_sync_swarm_training_learns_what_dorl_train_learns(tmp_path):
+def test_sync_swarm_training_learns_what_dorl_train_learns(tmp_path, dorl_train_reference):
     # GIVEN the same scenario, learner settings and seed, WHEN a swarm trains and `dorl train` trains
     report = swarm_train(tmp_path / "swarm", "--sync", "--episodes", "4")
-    dorl("train", "--drones", "3", "--episodes", "4", "--out", str(tmp_path / "train"), "--no-progress",
-         *SCENARIO, *LEARNER)
+    train = dorl_train_reference
     # THEN the policies are equal array for array, and so are their training and evaluation logs
-    got, want = np.load(tmp_path / "swarm" / "policy.npz"), np.load(tmp_path / "train" / "policy.npz")
+    got, want = np.load(tmp_path / "swarm" / "policy.npz"), np.load(train / "policy.npz")
     assert sorted(got.files) == sorted(want.files)
     for name in want.files:
         if name != "__meta__":
             assert np.array_equal(got[name], want[name]), name
     assert str(got["__meta__"]) == str(want["__meta__"])
-    assert rows(tmp_path / "swarm" / "train.csv") == rows(tmp_path / "train" / "train.csv")
-    assert (tmp_path / "swarm" / "eval.csv").read_text() == (tmp_path / "train" / "eval.csv").read_text()
+    assert rows(tmp_path / "swarm" / "train.csv") == rows(train / "train.csv")
+    assert (tmp_path / "swarm" / "eval.csv").read_text() == (train / "eval.csv").read_text()
     assert (tmp_path / "swarm" / "checkpoint.pt").is_file()
     # and the report says what ran and what it cost
     assert (report["mode"], report["episodes"], report["episodes_flown"], report["updates"]) == ("sync", 4, 4, 2)
@@ -83,6 +80,7 @@ def test_async_swarm_training_trains_without_waiting_and_counts(tmp_path):
     assert (tmp_path / "run" / "policy.npz").is_file()
 
 
+@pytest.mark.starts_no_swarm
 def test_swarm_train_refuses_bad_options_before_starting(tmp_path):
     (tmp_path / "train.csv").write_text("episode\n")
     proc = dorl("swarm", "train", "--out", str(tmp_path), check=False)
@@ -94,6 +92,7 @@ def test_swarm_train_refuses_bad_options_before_starting(tmp_path):
     assert not processes_mentioning(str(tmp_path)), "nothing was started"
 
 
+@pytest.mark.starts_no_swarm
 def test_weights_latency_dates_a_version_by_its_first_report_heard():
     from dorl_runtime.swarm.train import install_waits
     # version 1: the learner's report came first; version 2: drone 0's install overtook it

@@ -29,9 +29,7 @@ from dorl_runtime.swarm.train import check_train_plan
 
 pytestmark = pytest.mark.timeout(400)
 DRONES = 3
-SCENARIO = ["--periods", "2", "--seed", "0"]
-LEARNER = ["--set", "learner.envs=2", "--set", "learner.workers=0", "--set", "learner.eval_interval=2",
-           "--set", "learner.eval_episodes=2", "--set", "learner.hidden=8", "--set", "learner.epochs=1"]
+from conftest import REFERENCE_LEARNER as LEARNER, REFERENCE_SCENARIO as SCENARIO
 KILL_AT_EPISODE_1 = """
     [[fault]]
     action = "kill"
@@ -90,12 +88,11 @@ def test_the_learner_killed_mid_training_async_the_drones_fly_on_and_it_resumes(
     assert not processes_mentioning(str(out))
 
 
-def test_the_learner_killed_mid_training_sync_the_batch_is_flown_again_and_learns_what_dorl_train_learns(tmp_path):
+def test_the_learner_killed_mid_training_sync_the_batch_is_flown_again_and_learns_what_dorl_train_learns(tmp_path, dorl_train_reference):
     # GIVEN the same kill in sync mode, and `dorl train` on the same seed
     out = tmp_path / "swarm"
     report = train(tmp_path, out, KILL_AT_EPISODE_1, "--sync", "--episodes", "4")
-    dorl("train", "--drones", str(DRONES), "--episodes", "4", "--out", str(tmp_path / "train"), "--no-progress",
-         *SCENARIO, *LEARNER)
+    train_dir = dorl_train_reference
     check_kill(report)
     # THEN the first batch (episodes 0 and 1) died with the learner and was flown again, with the
     # same seeds under episode numbers 2 and 3, then the second batch as 4 and 5
@@ -103,12 +100,12 @@ def test_the_learner_killed_mid_training_sync_the_batch_is_flown_again_and_learn
     tr = report["transitions"]
     assert tr["lost"] + tr["lost_with_learner"] == 2 * DRONES * 2 and set(tr["lost_by_episode"]) <= {"0", "1"}
     # AND the run learned exactly what `dorl train` learns: the same policy and logs
-    got, want = np.load(out / "policy.npz"), np.load(tmp_path / "train" / "policy.npz")
+    got, want = np.load(out / "policy.npz"), np.load(train_dir / "policy.npz")
     assert sorted(got.files) == sorted(want.files)
     assert all(np.array_equal(got[k], want[k]) for k in want.files if k != "__meta__")
     assert str(got["__meta__"]) == str(want["__meta__"])
-    assert (out / "eval.csv").read_text() == (tmp_path / "train" / "eval.csv").read_text()
-    assert episodes_logged(out) == episodes_logged(tmp_path / "train") == [2, 4]
+    assert (out / "eval.csv").read_text() == (train_dir / "eval.csv").read_text()
+    assert episodes_logged(out) == episodes_logged(train_dir) == [2, 4]
     assert report["learner"]["masked"] == 0, "no half-flown episode reached the new incarnation"
     assert not processes_mentioning(str(out))
 
@@ -158,11 +155,13 @@ def test_the_learner_partitioned_with_its_link_delayed_the_run_completes(tmp_pat
     ({"action": "freeze", "at_period": 0, "agents": ["learner"]}, "needs duration_s"),
     ({"action": "kill", "at_period": 0, "episode": 4, "agents": ["learner"], "duration_s": 1}, "--episodes 4"),
 ])
+@pytest.mark.starts_no_swarm
 def test_learner_plans_that_could_not_complete_are_refused(fault, message):
     with pytest.raises(FaultPlanError, match=message):
         check_train_plan(parse_plan({"fault": [fault]}, list(range(DRONES)), flying=True), 4, 2)
 
 
+@pytest.mark.starts_no_swarm
 def test_a_flying_swarm_refuses_a_learner_fault():
     plan = parse_plan({"fault": [{"action": "restart", "at_period": 0, "agents": ["learner"]}]},
                       list(range(DRONES)), flying=True)
@@ -170,6 +169,7 @@ def test_a_flying_swarm_refuses_a_learner_fault():
         check_fly_plan(plan, 2, 2)
 
 
+@pytest.mark.starts_no_swarm
 def test_swarm_train_refuses_a_bad_plan_before_starting(tmp_path):
     plan = tmp_path / "plan.toml"
     plan.write_text('[[fault]]\naction = "kill"\nat_period = 0\nagents = ["learner"]\n')
@@ -233,7 +233,7 @@ def test_a_drone_killed_mid_training_its_steps_are_masked_and_training_goes_on(t
     assert not processes_mentioning(str(out))
 
 
-def test_the_world_restarted_mid_training_the_period_resumes_and_sync_still_learns_what_dorl_train_learns(tmp_path):
+def test_the_world_restarted_mid_training_the_period_resumes_and_sync_still_learns_what_dorl_train_learns(tmp_path, dorl_train_reference):
     # GIVEN the world service killed and started again on its state file as period 1 of episode 1
     # begins, in sync mode, and `dorl train` on the same seed
     out = tmp_path / "swarm"
@@ -244,8 +244,7 @@ def test_the_world_restarted_mid_training_the_period_resumes_and_sync_still_lear
         at_period = 1
         agents = ["world"]
     """, "--sync", "--episodes", "4")
-    dorl("train", "--drones", str(DRONES), "--episodes", "4", "--out", str(tmp_path / "train"), "--no-progress",
-         *SCENARIO, *LEARNER)
+    train_dir = dorl_train_reference
     [restart] = report["faults"]
     assert restart["applied"] and restart["targets"] == ["world"] and restart["landed_episode"] == 1
     # THEN the drones waited for it (their sensing query asked again, bounded), the period resumed
@@ -257,10 +256,10 @@ def test_the_world_restarted_mid_training_the_period_resumes_and_sync_still_lear
     tr = report["transitions"]
     assert tr["sent"] == tr["received"] == 4 * DRONES * 2 and tr["lost"] == 0
     # AND the resumed world's truth is the fault-free one: the run learned exactly what `dorl train` learns
-    got, want = np.load(out / "policy.npz"), np.load(tmp_path / "train" / "policy.npz")
+    got, want = np.load(out / "policy.npz"), np.load(train_dir / "policy.npz")
     assert all(np.array_equal(got[k], want[k]) for k in want.files if k != "__meta__")
-    assert (out / "eval.csv").read_text() == (tmp_path / "train" / "eval.csv").read_text()
-    assert untimed_rows(out / "train.csv") == untimed_rows(tmp_path / "train" / "train.csv"), \
+    assert (out / "eval.csv").read_text() == (train_dir / "eval.csv").read_text()
+    assert untimed_rows(out / "train.csv") == untimed_rows(train_dir / "train.csv"), \
         "the world's metrics of every episode too"
     assert not processes_mentioning(str(out))
 
@@ -386,6 +385,7 @@ def test_hostile_transitions_against_a_running_async_learner_are_refused_and_cou
 # --- the learner's side, in memory ------------------------------------------------------------------
 
 
+@pytest.mark.starts_no_swarm
 def test_the_worlds_report_of_who_did_not_fly_closes_an_episode_and_names_the_masked_drone():
     from dorl_runtime.agent.learning_protocol import Transition
     from dorl_runtime.learner.assembly import EpisodeAssembler, SwarmShape
@@ -411,6 +411,7 @@ def test_the_worlds_report_of_who_did_not_fly_closes_an_episode_and_names_the_ma
     assert b.mask[:, :, 2].tolist() == [[0.0, 0.0], [0.0, 0.0]] and b.mask[:, :, :2].all()
 
 
+@pytest.mark.starts_no_swarm
 def test_the_learner_puts_its_newest_weights_again_when_nothing_comes_in_after_an_update(tmp_path):
     from test_learner_service import CFG, KEYS, LEARN, SWARM, V, transition_payload
 

@@ -91,7 +91,7 @@ def run_train(args: argparse.Namespace) -> int:
     # paid by a training run only
     import asyncio
     from dorl_runtime.cli.train import load_train_config
-    from dorl_runtime.coordinator.trainer import CHECKPOINT_FILE
+    from dorl_runtime.coordinator.learner_config import CHECKPOINT_FILE
     from dorl_runtime.env.traffic.testbed import TestbedError, load_testbed
     from dorl_runtime.env.world import World, WorldError
     from dorl_runtime.epos.problem import EposConfig

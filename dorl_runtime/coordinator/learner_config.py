@@ -20,6 +20,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dorl_runtime.config import ConfigError, _format_validation
 
+# a run folder's checkpoint; here, not in trainer.py, so that commands which only check for it
+# (`swarm train`, `learner`) do not import torch
+CHECKPOINT_FILE = "checkpoint.pt"
+
 
 class LearnerConfig(BaseModel):
     """PPO with centralised training and decentralised execution (MAPPO-style, §5.5)."""

@@ -33,7 +33,7 @@ import torch
 
 from dorl_runtime.atomic import atomic_write
 from dorl_runtime.coordinator.learner import PPOLearner
-from dorl_runtime.coordinator.learner_config import LearnerConfig
+from dorl_runtime.coordinator.learner_config import CHECKPOINT_FILE, LearnerConfig
 from dorl_runtime.policy.numpy_policy import NumpyPolicy
 from dorl_runtime.coordinator.policy import export_policy
 from dorl_runtime.coordinator.rollout import Rollout, collect
@@ -43,7 +43,6 @@ from dorl_runtime.logs import get_logger
 
 CHECKPOINT_FORMAT = "dorl-train-checkpoint"
 CHECKPOINT_VERSION = 1
-CHECKPOINT_FILE = "checkpoint.pt"
 POLICY_FILE = "policy.npz"
 
 # Fields that change how a run is watched or how fast it goes, never what it learns: a resume
