@@ -171,13 +171,12 @@ BAD_CASES = ["malformed", "binary", "plans 0", "no --target", "missing --target"
 @pytest.mark.parametrize("case", BAD_CASES)
 def test_swarm_up_checks_inputs_before_starting_anything(tmp_path, case):
     args, words = _bad_datasets(tmp_path)[case]
-    t0 = time.monotonic()
     res = dorl("swarm", "up", *args, "--iterations", "2", check=False, timeout=60)
     assert res.returncode == 2, res.stderr
     assert words in res.stderr and "Traceback" not in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert "did not" not in res.stderr  # refused up front: no router or agent was started
-    assert time.monotonic() - t0 < 20
+    assert not processes_mentioning(str(tmp_path))
 
 
 @pytest.mark.starts_no_swarm

@@ -14,7 +14,6 @@ import json
 import re
 import shlex
 import subprocess
-import time
 
 import numpy as np
 import pytest
@@ -239,12 +238,11 @@ def test_cli_build_refuses_bad_input_first(road, tmp_path, case):
                      "--step-length 0.7: 60 s must be a whole number of steps"),
         "step nan": (["--source", "grid", "--step-length", "nan"], "--step-length nan: must be in (0, 1]"),
     }[case]
-    t0 = time.monotonic()
     res = dorl("traffic", "build", *([] if "grid" in argv else base), *argv, check=False, timeout=60)
     assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
     err = res.stderr.strip().splitlines()
     assert len(err) == 1 and words in err[0], res.stderr
-    assert time.monotonic() - t0 < 15 and not (tmp_path / "o.npz").exists()
+    assert not (tmp_path / "o.npz").exists(), "refused before anything was built"
 
 
 def test_cli_rebuild_command_and_clock_from_the_scenario(road, tmp_path):
