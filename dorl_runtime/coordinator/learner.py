@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from dorl_runtime.coordinator import bptt
+from dorl_runtime.coordinator.adam import Adam
 from dorl_runtime.coordinator.critic import CentralCritic
 from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.coordinator.policy import NORM_EPS, RecurrentActor
@@ -95,10 +96,10 @@ class PPOLearner:
         ids = n_agents if cfg.agent_id else 0
         self.actor = RecurrentActor(obs_dim, n_actions, cfg.hidden, cfg.layers, cfg.feature_norm, ids, cfg.head_gain)
         self.critic = CentralCritic(obs_dim, n_agents, cfg.hidden, cfg.layers, cfg.feature_norm, ids)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, eps=cfg.adam_eps, weight_decay=cfg.weight_decay)
-        self.critic_opt = torch.optim.Adam(
-            self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.adam_eps, weight_decay=cfg.weight_decay
-        )
+        # torch.optim.Adam's arithmetic without its torch._dynamo import (coordinator/adam.py)
+        self.actor_opt = Adam(self.actor.parameters(), lr=cfg.lr, eps=cfg.adam_eps, weight_decay=cfg.weight_decay)
+        self.critic_opt = Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.adam_eps,
+                               weight_decay=cfg.weight_decay)
         self.norm: RunningNorm | IdentityNorm = (
             RunningNorm(beta=cfg.value_norm_beta) if cfg.value_norm == "running" else IdentityNorm()
         )
