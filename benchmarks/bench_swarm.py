@@ -1,6 +1,7 @@
 """Swarm figures on this machine: EPOS iteration latency with 16 and 64 agent processes against
-a bound from a measured one-hop round trip, messages and bytes per iteration (tree against
-all-to-all), and memory per agent process. Prints figures; asserts nothing.
+a bound from a measured one-hop round trip, the CPU time it took, messages and bytes per
+iteration (tree against all-to-all), and memory per agent process. Prints figures; asserts
+nothing.
 
     python3 benchmarks/bench_swarm.py            # 16 and 64 agents
     python3 benchmarks/bench_swarm.py --agents 16 --iterations 40
@@ -8,6 +9,11 @@ all-to-all), and memory per agent process. Prints figures; asserts nothing.
 The one-hop figure is a ping-pong between two agent-like processes over the same router, with
 the agents' Zenoh settings and asyncio bridge: half its round trip is what one EPOS message
 costs from put to handler. An iteration needs 2 × depth such hops (up the tree, then down).
+
+On a machine with fewer cores than processes the latency follows the CPU time: every hop waits
+for a core. So the run's CPU time is printed per iteration (all agent processes, the router),
+beside the same runtimes' work over an in-memory bus (envelopes, wire, fencing, the cores; no
+Zenoh, no scheduling) and one core's decision alone.
 """
 
 from __future__ import annotations
@@ -27,10 +33,14 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from dorl_runtime.agent.commands import CTL_SENDER, RunCommand  # noqa: E402
+from dorl_runtime.agent.envelope import Envelope, Kind, pack_map  # noqa: E402
+from dorl_runtime.agent.keys import Keys  # noqa: E402
+from dorl_runtime.agent.runtime import AgentData, AgentRuntime  # noqa: E402
 from dorl_runtime.agent.zconf import Credentials, ZenohOptions, open_session  # noqa: E402
-from dorl_runtime.epos.dataset import read_dataset  # noqa: E402
+from dorl_runtime.epos.dataset import agent_ids  # noqa: E402
 from dorl_runtime.epos.engine import run_cores  # noqa: E402
-from dorl_runtime.epos.problem import EposConfig  # noqa: E402
+from dorl_runtime.epos.problem import EposConfig, EposProblem  # noqa: E402
 from dorl_runtime.epos.tree import depth_levels  # noqa: E402
 from dorl_runtime.logs import configure_logging  # noqa: E402
 from dorl_runtime.swarm.children import Children, dorl_command  # noqa: E402
@@ -133,14 +143,64 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def _agents_data(dataset: Path) -> list[AgentData]:
+    """Every agent's data as its process reads it (sparse integer plans where they are)."""
+    return [AgentData.from_dataset(dataset, a) for a in agent_ids(dataset)]
+
+
 def compute_step_s(dataset: Path, iterations: int) -> float:
-    """Time one agent core spends per iteration (in-process engine, no network, no encoding)."""
-    problem = read_dataset(dataset).problem()
+    """Time one agent core spends per iteration (in-process engine, no network, no encoding),
+    with the plans and the decision model an agent process has."""
+    data = _agents_data(dataset)
+    problem = EposProblem(tuple(d.plans for d in data), data[0].goal, tuple(d.agent for d in data))
     cfg = EposConfig(iterations=iterations, seed=1)
     run_cores(problem, cfg, encode=False)
     t0 = time.perf_counter()
     run_cores(problem, cfg, encode=False)
     return (time.perf_counter() - t0) / (iterations * problem.agents)
+
+
+def runtimes_in_memory(dataset: Path, iterations: int, runs: int = 3) -> tuple[float, float]:
+    """CPU seconds per iteration, and per EPOS message, of every agent's `AgentRuntime` (what an
+    agent process runs on its loop, less Zenoh) over an in-memory bus: FIFO delivery, no
+    timers firing. The best of `runs` runs after a first one; run starts are left out."""
+    keys = Keys("bench")
+    queue: list[tuple[str, bytes]] = []
+    rts = {d.agent: AgentRuntime(d, keys, 1, put=lambda k, p: queue.append((k, p)), set_timer=lambda t, d: None,
+                                 cancel_timer=lambda t: None) for d in _agents_data(dataset)}
+    for rt in rts.values():
+        for a in rts:
+            rt.on_liveliness(keys.alive(str(a), 1), False)
+    best = (math.inf, math.inf)
+    for run in range(runs + 1):
+        cmd = RunCommand(run, EposConfig(iterations=iterations, seed=1, timeout=2.0), all_sparse=True).to_map()
+        ctl = Envelope(keys.swarm, Kind.CTL, CTL_SENDER, 0, run, 0, "", -1, pack_map(cmd)).encode()
+        for rt in rts.values():
+            rt.on_payload("ctl", keys.ctl, ctl)
+        cpu, messages = 0.0, 0
+        while queue:
+            key, payload = queue.pop(0)
+            parts = key.split("/")
+            if parts[2] == "epos":
+                t0 = time.process_time()
+                rts[int(parts[3])].on_payload("epos", key, payload)
+                cpu += time.process_time() - t0
+                messages += 1
+        if run:
+            best = min(best, (cpu / iterations, cpu / max(1, messages)))
+    return best
+
+
+def _cpu_s(pids) -> float:
+    """User + system CPU seconds of these processes, all threads."""
+    total = 0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 def compute_bound_s(agents: int, step_s: float, hop_s: float, cpus: int, children: int = 2) -> float:
@@ -158,7 +218,12 @@ async def bench(agents: int, iterations: int, dataset: Path) -> dict:
     async with Swarm(spec) as sw:
         out["bring_up_s"] = time.perf_counter() - t0
         hop = await one_hop_s()
-        tree = [await sw.run() for _ in range(2)][-1]  # the first run warms caches
+        await sw.run()  # the first run warms caches
+        agent_pids = [c.pid for c in sw.children.all() if c.name.startswith("agent-") and c.alive()]
+        router = sw.children["router"].pid
+        cpu0 = _cpu_s(agent_pids), _cpu_s([router])
+        tree = await sw.run()
+        cpu1 = _cpu_s(agent_pids), _cpu_s([router])
         out["rss_mb"] = [rss_mb(c.pid) for c in sw.children.all() if c.name.startswith("agent-") and c.alive()]
         out["router_rss_mb"] = rss_mb(sw.children["router"].pid)
     spec_a2a = SwarmSpec(str(dataset), list(range(agents)), cfg, mode="all-to-all",
@@ -178,7 +243,12 @@ async def bench(agents: int, iterations: int, dataset: Path) -> dict:
         a2a_app_bytes_per_it=a2a.bytes / iterations,
         a2a_wire_bytes_per_it=a2a.wire_bytes["total"] / iterations,
         completed=tree.completed and a2a.completed,
+        agents_cpu_ms_per_it=(cpu1[0] - cpu0[0]) / iterations * 1e3,
+        router_cpu_ms_per_it=(cpu1[1] - cpu0[1]) / iterations * 1e3,
     )
+    mem_it, mem_msg = runtimes_in_memory(dataset, iterations)
+    out["memory_bus_ms_per_it"] = mem_it * 1e3
+    out["memory_bus_us_per_msg"] = mem_msg * 1e6
     step = compute_step_s(dataset, iterations)
     out["step_ms"] = step * 1e3
     out["compute_bound_ms"] = compute_bound_s(agents, step, hop, os.cpu_count() or 1) * 1e3
@@ -210,6 +280,10 @@ def main() -> None:
                   f"bound 2×depth×hop = {r['bound_ms']:.2f} ms")
             print(f"  iteration latency: median {r['iteration_ms_median']:.2f} ms, p90 {r['iteration_ms_p90']:.2f} ms "
                   f"= {r['iteration_ms_median'] / r['bound_ms']:.2f}× the bound (target ≤ 3×)")
+            print(f"  CPU per iteration: agent processes {r['agents_cpu_ms_per_it']:.1f} ms, router "
+                  f"{r['router_cpu_ms_per_it']:.1f} ms (the run's, whole processes; the clock ticks 10 ms); "
+                  f"the same runtimes over an in-memory bus {r['memory_bus_ms_per_it']:.1f} ms "
+                  f"({r['memory_bus_us_per_msg']:.0f} µs per message)")
             print(f"  one core's compute per iteration {r['step_ms']:.2f} ms; with it, levels sharing "
                   f"{os.cpu_count()} CPUs: bound {r['compute_bound_ms']:.2f} ms = "
                   f"{r['iteration_ms_median'] / r['compute_bound_ms']:.2f}× measured/bound")

@@ -484,3 +484,53 @@ def test_held_messages_are_bounded_in_bytes_as_well_as_in_count(dataset):
     assert rt.held_bytes <= MAX_HELD_BYTES
     assert rt.meter.rejected["held-overflow"] == n - MAX_HELD_BYTES // len(body)
     assert [e.run for e in rt._held][-1] == 100 + n - 1  # the oldest went first
+
+
+def test_the_vector_memories_change_no_byte_on_the_wire(dataset):
+    # GIVEN two in-memory swarms over the same data, one whose runtimes remember the vectors they
+    # sent and received (as agents do), one whose runtimes encode and decode every vector afresh
+    from dorl_runtime.epos import wire
+
+    class Afresh(wire.Encoder):
+        def vector(self, slot, v):
+            return wire.encode_vector(v)
+
+    cfg = EposConfig(iterations=12, seed=2)
+    sent = {}
+    for name in ("memory", "afresh"):
+        bus = _bus(dataset)
+        if name == "afresh":
+            for rt in bus.rts.values():
+                rt.encoder, rt.decoder = Afresh(), wire.Decoder(entries=0)
+        log = sent[name] = []
+        put = bus.queue_put
+        bus.queue_put = lambda key, payload, put=put, log=log: (log.append((key, payload)), put(key, payload))
+        for rt in bus.rts.values():
+            rt._put = bus.queue_put
+        # WHEN each runs twice
+        for run in range(2):
+            bus.ctl(_run_body(cfg, run), run)
+            bus.pump()
+        hits = sum(rt.encoder.hits + rt.decoder.hits for rt in bus.rts.values())
+        assert (hits > 0) == (name == "memory")
+    # THEN they put the same bytes on the same keys, in the same order
+    epos = {name: [(k, p) for k, p in log if "/epos/" in k] for name, log in sent.items()}
+    assert len(epos["memory"]) == 2 * 2 * (9 - 1) * 12
+    assert epos["memory"] == epos["afresh"]
+
+
+def test_a_view_digest_is_its_members_digest():
+    from dorl_runtime.agent.membership import View
+
+    v = View(3, 1, (0, 2, 10))
+    assert v.digest == digest((10, 0, 2)) and v.without({"2"}).digest == digest((0, 2, 10))
+    assert v == View(3, 1, (0, 2, 10)) and "digest" not in repr(v)
+
+
+def test_timer_keys_hash_as_their_fields_do():
+    from dorl_runtime.epos.messages import Phase, TimerKey
+
+    a, b = TimerKey(2, 5, Phase.WAIT_UP), TimerKey(2, 5, Phase.WAIT_UP)
+    assert a == b and hash(a) == hash(b) and {("core", 1, a): 1}[("core", 1, b)] == 1
+    assert a != TimerKey(2, 5, Phase.WAIT_DOWN) and a != TimerKey(2, 6, Phase.WAIT_UP)
+    assert len({TimerKey(e, i, p) for e in range(3) for i in range(3) for p in Phase}) == 3 * 3 * len(Phase)

@@ -34,6 +34,9 @@ class Kind(IntEnum):
     WELCOME = 8  # a member to a drone the swarm takes back mid-episode (agent/flight.py)
 
 
+_KINDS = {k.value: k for k in Kind}
+
+
 class EnvelopeRejected(Exception):
     """A remote payload was refused; `reason` is a short, countable label.
 
@@ -60,11 +63,15 @@ class Envelope:
     body: bytes
 
     def encode(self) -> bytes:
-        return msgpack.packb(
-            [MAGIC, VERSION, self.swarm, int(self.kind), self.sender, self.incarnation,
-             self.run, self.epoch, self.view, self.iteration, self.body],
-            use_bin_type=True,
-        )
+        return pack_envelope(self.swarm, self.kind, self.sender, self.incarnation, self.run, self.epoch,
+                             self.view, self.iteration, self.body)
+
+
+def pack_envelope(swarm: str, kind: Kind, sender: str, incarnation: int, run: int, epoch: int, view: str,
+                  iteration: int, body: bytes) -> bytes:
+    """`Envelope(...).encode()` without building the Envelope (every message an agent sends)."""
+    return msgpack.packb([MAGIC, VERSION, swarm, int(kind), sender, incarnation, run, epoch, view, iteration, body],
+                         use_bin_type=True)
 
 
 def _int(value, name: str, lo: int = -1, hi: int = 2**63 - 1) -> int:
@@ -92,8 +99,8 @@ def open_envelope(payload: bytes, swarm: str, max_payload: int = MAX_PAYLOAD) ->
     if env_swarm != swarm:
         raise EnvelopeRejected("wrong-swarm", f"{env_swarm!r:.40}")
     try:
-        kind = Kind(kind)
-    except (ValueError, TypeError):
+        kind = _KINDS[kind]  # what Kind(kind) finds (its members by value), without Enum's call path
+    except (KeyError, TypeError):
         raise EnvelopeRejected("bad-kind", f"{kind!r:.20}") from None
     if not isinstance(sender, str) or not 0 < len(sender) <= 64:
         raise EnvelopeRejected("bad-field", "sender")

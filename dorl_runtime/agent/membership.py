@@ -14,7 +14,7 @@ carries, so a message from before the repair is recognised and dropped.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 def agent_sort_key(agent: str) -> tuple:
@@ -76,10 +76,11 @@ class View:
     run: int
     epoch: int
     members: tuple[str, ...]
+    # a function of `members`, computed once: every EPOS message sent or received is fenced on it
+    digest: str = field(init=False, compare=False, repr=False)
 
-    @property
-    def digest(self) -> str:
-        return digest(self.members)
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "digest", digest(self.members))
 
     def without(self, gone: set[str]) -> "View":
         """The next epoch after `gone` left (joiners never enter a running view)."""

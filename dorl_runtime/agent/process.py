@@ -32,6 +32,7 @@ if TYPE_CHECKING:  # a flying drone's brain (pydantic, the world model): built b
     from dorl_runtime.agent.drone import DroneBrain
 
 _STOP = object()
+MAX_PUBLISHERS = 64
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,38 +53,75 @@ class AgentOptions:
 class ZenohDriver:
     """Turns the runtime's puts and timers into Zenoh puts and loop timers."""
 
-    def __init__(self, session, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue) -> None:
+    def __init__(self, session, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue, *,
+                 publishers: bool = False) -> None:
         self._session = session
         self._loop = loop
         self._queue = queue
-        self._timers: dict[object, asyncio.TimerHandle] = {}
+        # Timers are deadlines under one loop timer, armed for the earliest: the core arms and
+        # cancels a wait every iteration (a timer handle each, left in the loop's heap until
+        # its time came), while a wait that runs out is rare.
+        self._deadlines: dict[object, float] = {}
+        self._wake: asyncio.TimerHandle | None = None
+        self._wake_at = 0.0
         # Block rather than drop when a queue is full: a dropped EPOS message costs a timeout.
         # Not `express`: express messages each take a whole batch of the transmit queue, and
         # bursts (64 agents sharing plans) were lost that way; batching measured no slower.
         self._cc = zenoh.CongestionControl.BLOCK
+        # With `publishers`, a publisher per key this process writes to (an agent: its parent's
+        # and children's inboxes, its report key): Zenoh then neither parses nor resolves the
+        # key on every put, and the router gets a declared key id instead of the string.
+        # Bounded: a run touches a few keys; past the bound the oldest is undeclared. The
+        # owner undeclares them (`undeclare_publishers`) before it closes the session.
+        self._publishers: dict[str, object] | None = {} if publishers else None
 
     def put(self, key: str, payload: bytes) -> None:
-        self._session.put(key, payload, congestion_control=self._cc)
+        if self._publishers is None:
+            self._session.put(key, payload, congestion_control=self._cc)
+            return
+        pub = self._publishers.get(key)
+        if pub is None:
+            if len(self._publishers) >= MAX_PUBLISHERS:
+                self._publishers.pop(next(iter(self._publishers))).undeclare()
+            pub = self._publishers[key] = self._session.declare_publisher(key, congestion_control=self._cc)
+        pub.put(payload)
 
     def set_timer(self, token, delay: float) -> None:
-        old = self._timers.pop(token, None)
-        if old is not None:
-            old.cancel()
-        self._timers[token] = self._loop.call_later(delay, self._fire, token)
-
-    def _fire(self, token) -> None:
-        self._timers.pop(token, None)
-        self._queue.put_nowait(("timer", token))
+        at = self._loop.time() + delay
+        self._deadlines.pop(token, None)  # re-armed: it goes last, as a new timer would
+        self._deadlines[token] = at
+        if self._wake is None or at < self._wake_at:
+            self._arm(at)
 
     def cancel_timer(self, token) -> None:
-        handle = self._timers.pop(token, None)
-        if handle is not None:
-            handle.cancel()
+        self._deadlines.pop(token, None)  # the loop timer stays; it re-arms for what is left
 
     def cancel_all(self) -> None:
-        for h in self._timers.values():
-            h.cancel()
-        self._timers.clear()
+        self._deadlines.clear()
+        if self._wake is not None:
+            self._wake.cancel()
+            self._wake = None
+
+    def _arm(self, at: float) -> None:
+        if self._wake is not None:
+            self._wake.cancel()
+        self._wake = self._loop.call_at(at, self._fire)
+        self._wake_at = at
+
+    def _fire(self) -> None:
+        self._wake = None
+        now = self._loop.time()
+        due = sorted((at, n, token) for n, (token, at) in enumerate(self._deadlines.items()) if at <= now)
+        for _, _, token in due:
+            del self._deadlines[token]
+        if self._deadlines:
+            self._arm(min(self._deadlines.values()))
+        for _, _, token in due:  # in deadline order, as separate loop timers would fire
+            self._queue.put_nowait(("timer", token))
+
+    def undeclare_publishers(self) -> None:
+        while self._publishers:
+            self._publishers.popitem()[1].undeclare()
 
 
 def _sense_via(session, key: str, timeout_s: float):
@@ -111,13 +149,13 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: Dr
     data = data or AgentData.from_dataset(opts.dataset, opts.agent, opts.max_plans)
     incarnation = opts.incarnation or time.time_ns() // 1000
     loop = asyncio.get_running_loop()
-    queue: asyncio.Queue = asyncio.Queue()
+    queue = _Inbox(loop)
     budget = ByteBudget()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, queue.put_nowait, _STOP)
 
     with open_session(opts.zenoh) as session:
-        driver = ZenohDriver(session, loop, queue)
+        driver = ZenohDriver(session, loop, queue, publishers=True)
         rt = AgentRuntime(
             data, keys, incarnation, put=driver.put, set_timer=driver.set_timer,
             cancel_timer=driver.cancel_timer, epos_timeout_s=opts.epos_timeout_s,
@@ -150,13 +188,18 @@ async def run_agent(opts: AgentOptions, data: AgentData | None = None, brain: Dr
                 log.info("agent up", incarnation=incarnation, plans=len(data.plans), dim=data.plans.dim)
             flying = asyncio.create_task(_fly(flight, log)) if flight is not None else None
             try:
-                await _consume(rt, queue, log, flight, learning, budget)
+                queue.serve(lambda item: _handle(rt, item, log, flight, learning, budget))
+                await queue.stopped
             finally:
                 if flying is not None:
                     flying.cancel()
                     await asyncio.gather(flying, return_exceptions=True)
         finally:
             driver.cancel_all()
+            try:
+                driver.undeclare_publishers()
+            except Exception as err:  # the session may already be gone; we are leaving anyway
+                log.debug("undeclare failed", error=str(err))
             for d in reversed(declared):
                 try:
                     d.undeclare()
@@ -199,29 +242,75 @@ async def _fetch_weights(session, key: str, learning: DroneLearning, timeout_s: 
             await asyncio.sleep(max(0.0, began + 1.0 - time.monotonic()))
 
 
-async def _consume(rt: AgentRuntime, queue: asyncio.Queue, log, flight: FlightLoop | None = None,
-                   learning: DroneLearning | None = None, budget: ByteBudget | None = None) -> None:
-    while not rt.stop_requested:
-        item = await queue.get()
-        if item is _STOP:
+class _Inbox:
+    """Where the bridges, the timers and the signal handlers hand items to the loop: each is
+    handled in the call that hands it over, on the loop, in the order handed over.
+
+    The bridges call `loop.call_soon_threadsafe(inbox.put_nowait, item)`, as they would with
+    an asyncio.Queue. Through a Queue every item cost a future and two passes of the loop (the
+    put wakes the consumer's task, which runs on the next pass); here it costs one. An echo
+    process on the project's 2 cores (Zenoh callback, loop, put) took 310-333 µs of CPU per
+    message this way against 317-370 through a Queue. Items that come before `serve`
+    (while a drone fetches its weights) wait and are handled first, in order. `_STOP` (a
+    signal), or a handler that returns False (the runtime was told to stop), resolves
+    `stopped`; what comes after is dropped (the process is leaving).
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.stopped: asyncio.Future = loop.create_future()
+        self._handle = None
+        self._early: list = []
+
+    def put_nowait(self, item) -> None:
+        if self.stopped.done():
             return
-        if budget is not None and isinstance(item[-1], bytes):
-            if dropped := budget.taken(len(item[-1])):  # counted where the agent's refusals are
-                rt.meter.rejected["inbox-full"] += dropped
-        try:
-            kind = item[0]
-            if kind == "world" and flight is not None:
-                rt.meter.received(item[1], len(item[2]))
-                flight.on_episode_payload(item[2])
-            elif kind == "weights" and learning is not None:
-                rt.meter.received(item[1], len(item[2]))
-                learning.on_weights_payload(item[2])
-            elif kind == "alive":
-                rt.on_liveliness(item[1], item[2])
-            elif kind == "timer":
-                rt.on_timer(item[1])
-            else:
-                rt.on_payload(kind, item[1], item[2])
-        except Exception:  # our own bug on one item: log it loudly, count it, keep serving
-            rt.meter.reject("internal-error")
-            log.exception("internal error while handling an item", kind=item[0])
+        if self._handle is None:
+            self._early.append(item)
+        elif item is _STOP:
+            self.stopped.set_result(None)
+        else:
+            self._handle(item)
+
+    def serve(self, handle) -> None:
+        """Handle what came so far, then each item as it comes; `handle(item)` returns whether
+        to go on."""
+
+        def one(item) -> None:
+            if not handle(item) and not self.stopped.done():
+                self.stopped.set_result(None)
+
+        early, self._early = self._early, []
+        for item in early:
+            if self.stopped.done():
+                return
+            if item is _STOP:
+                self.stopped.set_result(None)
+                return
+            one(item)
+        self._handle = one
+
+
+def _handle(rt: AgentRuntime, item, log, flight: FlightLoop | None = None,
+            learning: DroneLearning | None = None, budget: ByteBudget | None = None) -> bool:
+    """One item from the inbox; False once the runtime was asked to stop."""
+    if budget is not None and isinstance(item[-1], bytes):
+        if dropped := budget.taken(len(item[-1])):  # counted where the agent's refusals are
+            rt.meter.rejected["inbox-full"] += dropped
+    try:
+        kind = item[0]
+        if kind == "world" and flight is not None:
+            rt.meter.received(item[1], len(item[2]))
+            flight.on_episode_payload(item[2])
+        elif kind == "weights" and learning is not None:
+            rt.meter.received(item[1], len(item[2]))
+            learning.on_weights_payload(item[2])
+        elif kind == "alive":
+            rt.on_liveliness(item[1], item[2])
+        elif kind == "timer":
+            rt.on_timer(item[1])
+        else:
+            rt.on_payload(kind, item[1], item[2])
+    except Exception:  # our own bug on one item: log it loudly, count it, keep serving
+        rt.meter.reject("internal-error")
+        log.exception("internal error while handling an item", kind=item[0])
+    return not rt.stop_requested

@@ -73,6 +73,7 @@ class TreeRuns:
             all_sparse=all_sparse, run=run, epoch=epoch,
         )
         rt.meter.reset()
+        rt.encoder.forget()
         return RunState(run, config, members, View(run, epoch, members), core, rt.clock(), warm=warm, goal=goal,
                         resumed_epoch=epoch, start_epoch=epoch)
 
@@ -92,7 +93,10 @@ class TreeRuns:
                 phase = "up" if isinstance(msg, Up) else "down"
                 vec = vectors.get(id(msg.response))
                 if vec is None:
-                    vec = vectors[id(msg.response)] = wire.encode_vector(msg.response)
+                    # most responses of a settled tree are the last ones sent there again (one
+                    # slot for the Downs: every child gets the same global response)
+                    slot = ("up", eff.to) if phase == "up" else "down"
+                    vec = vectors[id(msg.response)] = rt.encoder.vector(slot, msg.response)
                 rt.put_env(Kind.EPOS, eff.to, phase, msg.run, msg.epoch, st.view.digest,
                            msg.iteration, wire.encode(msg, vector=vec))
             elif isinstance(eff, SetTimer):

@@ -46,7 +46,9 @@ import numpy as np
 
 from dorl_runtime.agent.alltoall import AllToAll
 from dorl_runtime.agent.commands import CTL_SENDER, RunCommand
-from dorl_runtime.agent.envelope import Envelope, EnvelopeRejected, Kind, open_envelope, pack_map, unpack_map
+from dorl_runtime.agent.envelope import (
+    Envelope, EnvelopeRejected, Kind, open_envelope, pack_envelope, pack_map, unpack_map,
+)
 from dorl_runtime.agent.keys import Keys
 from dorl_runtime.agent.membership import Membership
 from dorl_runtime.agent.meter import Meter
@@ -118,6 +120,9 @@ class AgentRuntime:
         self.clock = clock
         self.membership = Membership()
         self.meter = Meter()
+        # the EPOS vectors this agent sent and received last: a settled tree's are mostly the same
+        self.encoder = wire.Encoder()
+        self.decoder = wire.Decoder()
         self.state: RunState | None = None  # the current tree run
         self.a2a: AllToAll | None = None  # the current all-to-all comparison run
         self.runs = TreeRuns(self)
@@ -242,7 +247,7 @@ class AgentRuntime:
         if int(env.sender) not in st.view.members:
             raise EnvelopeRejected("not-member", env.sender)
         try:
-            msg = wire.decode(env.body)
+            msg = self.decoder.decode(env.body)
         except wire.WireError as err:
             raise EnvelopeRejected("bad-body", str(err)[:80]) from None
         if (msg.run, msg.epoch, msg.iteration, msg.sender) != (env.run, env.epoch, env.iteration, int(env.sender)):
@@ -370,8 +375,7 @@ class AgentRuntime:
     def put_env(self, kind: Kind, to: int, phase: str, run: int, epoch: int, view: str,
                 iteration: int, body: bytes) -> int:
         """An enveloped message on agent `to`'s key for `phase`, metered as sent; its bytes."""
-        env = Envelope(self.keys.swarm, kind, self.name, self.incarnation, run, epoch, view, iteration, body)
-        payload = env.encode()
+        payload = pack_envelope(self.keys.swarm, kind, self.name, self.incarnation, run, epoch, view, iteration, body)
         key = self.keys.epos(str(to), phase, self.name)
         self.meter.sent(key, phase, iteration, len(payload))
         self._put(key, payload)

@@ -7,7 +7,7 @@ Vectors are float64 arrays that receivers only read; the wire format (`wire.py`)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
@@ -78,6 +78,14 @@ class TimerKey:
     epoch: int
     iteration: int
     phase: Phase
+    # Hashed once: a driver files every timer under its key, and Enum's __hash__ is Python code.
+    _hash: int = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_hash", hash((self.epoch, self.iteration, self.phase)))
+
+    def __hash__(self) -> int:
+        return self._hash
 
 
 @dataclass(frozen=True, slots=True)
