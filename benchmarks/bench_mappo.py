@@ -1,7 +1,8 @@
 """MAPPO training throughput on the basic scenario (16 drones, 8 periods × 30 minute-steps,
 dense testbed) and where the time goes.
 
-Target (issue 5): 5 000 MAPPO episodes in ≤ 30 minutes on the 2-core machine (≥ 2.8 episodes/s).
+Target (issue 11): 5 000 MAPPO episodes in ≤ 15 minutes on the 2-core machine (≥ 5.6 episodes/s;
+issue 5 asked for 30 minutes).
 Trains --episodes episodes (no evaluation, no files) with the settings recommended for the
 shipped run — minibatch 1920 (the whole 8-episode rollout per gradient step: MAPPO's
 num_mini_batch = 1) and the learner's defaults, so the bptt kernel (coordinator/bptt.py) with two
@@ -28,14 +29,14 @@ from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.coordinator.mappo_trainer import build_mappo_trainer
 from dorl_runtime.env.traffic.testbed import load_testbed
 
-TARGET_EPISODES, TARGET_S = 5000, 1800.0
+TARGET_EPISODES, TARGET_S = 5000, 900.0
 
 
 def run(cfg: ScenarioConfig, values, fields: dict[str, Any]) -> dict[str, Any]:
     learner = LearnerConfig(eval_interval=0, checkpoint_interval=fields["episodes"], **fields)
     load0 = os.getloadavg()[0]
-    cpu0 = time.process_time()
     trainer = build_mappo_trainer(cfg, learner, values, None, tensorboard=False)
+    cpu0 = time.process_time()  # the training's CPU seconds, both threads (not the worlds' set-up)
     t0 = time.perf_counter()
     try:
         trainer.train()
@@ -54,7 +55,7 @@ def report(r: dict[str, Any]) -> float:
     print(f"  {n} episodes in {r['wall']:.1f} s: {eps:.3f} episodes/s; 5 000 episodes ≈ "
           f"{TARGET_EPISODES / eps / 60:.1f} min (target {TARGET_S / 60:.0f} min: {'met' if TARGET_EPISODES / eps <= TARGET_S else 'missed'})")
     per = 8 / n  # seconds per 8 episodes (one update)
-    print(f"  per 8-episode update: rollout {t.get('rollout_s', 0) * per:.2f} s (actor forward {t.get('policy', 0) * per:.2f}, "
+    print(f"  per 8-episode update: rollout {t.get('rollout_s', 0) * per:.2f} s (actor {t.get('policy', 0) * per:.2f}, "
           f"timeslot world {t.get('env', 0) * per:.2f}, critic pass {t.get('critic', 0) * per:.2f}), "
           f"PPO update {t.get('update_s', 0) * per:.2f} s", end="")
     if "actor_s" in t:
@@ -62,8 +63,8 @@ def report(r: dict[str, Any]) -> float:
               "the next rollout runs while the critic's finish)")
     else:
         print()
-    print(f"  CPU {r['cpu']:.1f} s ({r['cpu'] / r['wall']:.2f} cores); load average {r['load'][0]:.2f} → "
-          f"{r['load'][1]:.2f} on {os.cpu_count()} cores")
+    print(f"  CPU {r['cpu']:.1f} s ({r['cpu'] / r['wall']:.2f} cores, {r['cpu'] * per:.2f} s per update); load average "
+          f"{r['load'][0]:.2f} → {r['load'][1]:.2f} on {os.cpu_count()} cores")
     return eps
 
 

@@ -199,3 +199,46 @@ def test_one_or_two_update_threads_give_the_same_bits():
 
 def losses(stats):
     return {k: v for k, v in stats.items() if not k.endswith("_s")}  # without the timings
+
+
+@pytest.mark.parametrize("agent_ids", [0, 3])
+def test_the_column_static_projection_equals_the_general_one_on_the_steps_that_run(agent_ids):
+    # GIVEN packed rows (L, N) whose columns keep one segment over the steps they run — as chunks
+    # inside a period — but not after them (a padded step there shows the next period)
+    torch.manual_seed(4)
+    T, E, U, Ds, Dd = 8, 2, 3, 5, 4
+    rng = np.random.default_rng(1)
+    static = rng.normal(size=(2, E, U, Ds)).astype(np.float32)
+    obs = np.concatenate([static[[0, 0, 0, 0, 0, 1, 1, 1]], rng.normal(size=(T, E, U, Dd)).astype(np.float32)], -1)
+    so = bptt.SegmentedObs.build(obs, Ds, agent_ids, NORM_EPS)
+    actor = RecurrentActor(Ds + Dd, 9, 6, 2, True, agent_ids)
+    critic = CentralCritic(Ds + Dd, U, 6, 2, True, agent_ids)
+    for p in list(actor.parameters()) + list(critic.parameters()):
+        p.data += 0.1 * torch.randn_like(p)
+    L, N = 4, E * U
+    times = (torch.arange(L) + 2)[:, None].expand(L, N)  # steps 2..5: step 5 is the next period's
+    envs, agents = torch.arange(E).repeat_interleave(U)[None].expand(L, N), torch.arange(U).repeat(E)[None].expand(L, N)
+    counts = [N, N, N, 2]  # the first two columns run into step 5: give them the chunk's own segment
+    times = times.clone()
+    times[3, :2] = 4
+    col = torch.arange(E).repeat_interleave(U)
+    swarm = bptt.swarm_rows(so, times[:, ::U], torch.arange(E)[None].expand(L, E))
+    running = (torch.arange(N)[None, :] < torch.tensor(counts)[:, None]).float()[..., None]
+    fast_rows, slow_rows = bptt.agent_rows(so, times, envs, agents, counts), bptt.agent_rows(so, times, envs, agents)
+    assert fast_rows.col_inv is not None and slow_rows.col_inv is None
+    w = torch.randn(L, N, 18)
+    for net, fn in ((actor, lambda r: bptt.actor_gates(actor, r, Ds)),
+                    (critic, lambda r: bptt.critic_inputs(critic, r, swarm, col, Ds))):
+        # WHEN the projection and its gradients are computed both ways (only running steps read)
+        outs, grads = [], []
+        for rows in (fast_rows, slow_rows):
+            net.zero_grad()
+            y = fn(rows) * running
+            (y * w[..., : y.shape[-1]]).sum().backward()
+            outs.append(y.detach())
+            grads.append({k: p.grad.clone() for k, p in net.named_parameters() if p.grad is not None})
+        # THEN they agree up to float rounding
+        torch.testing.assert_close(outs[0], outs[1], rtol=1e-5, atol=1e-5)
+        assert grads[0].keys() == grads[1].keys() and grads[0]
+        for k in grads[0]:
+            torch.testing.assert_close(grads[0][k], grads[1][k], rtol=1e-4, atol=1e-5, msg=k)

@@ -128,3 +128,28 @@ def test_mappo_trains_with_the_bptt_kernel_and_resumes_bit_for_bit(values, tmp_p
             assert torch.equal(full[net][k], resumed[net][k]), f"{net}.{k}"
     assert full["value_norm"] == resumed["value_norm"]
     assert rows(part) == rows(tmp_path / "full")
+
+
+def test_the_bptt_rollout_takes_the_actors_states_and_log_probabilities_from_the_numpy_policy(values):
+    # GIVEN the MAPPO trainer's actor, with a head that makes its policy far from uniform
+    from dorl_runtime.coordinator.rollout import collect
+
+    scen = ScenarioConfig(drones=3, periods=2)
+    learn = LearnerConfig(episodes=4, envs=2, workers=0, hidden=8, eval_interval=0, seed=2, head_gain=2.0)
+    trainer = build_mappo_trainer(scen, learn, values, None, tensorboard=False)
+    try:
+        actor, seeds = trainer.learner.actor, [11, 12]
+        # WHEN a rollout records them from the numpy policy that acted, or steps the torch actor
+        fast = collect(trainer.env, actor, None, seeds, sample=True, torch_actor=False)
+        ref = collect(trainer.env, actor, None, seeds, sample=True)
+        # THEN the episodes are the same and the records agree up to float rounding (float64 numpy)
+        assert np.array_equal(fast.actions, ref.actions) and np.array_equal(fast.obs, ref.obs)
+        assert np.array_equal(fast.rewards, ref.rewards) and np.array_equal(fast.mask, ref.mask)
+        assert fast.logp.dtype == ref.logp.dtype == np.float32 and fast.actor_h.dtype == np.float32
+        np.testing.assert_allclose(fast.logp, ref.logp, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(fast.actor_h, ref.actor_h, rtol=1e-5, atol=1e-6)
+        assert fast.logp.std() > 0.1 and np.abs(fast.actor_h).max() > 0.1  # non-trivial records
+        with pytest.raises(ValueError, match="critic=None"):
+            collect(trainer.env, actor, trainer.learner.critic, seeds, sample=True, torch_actor=False)
+    finally:
+        trainer.close()

@@ -5,8 +5,9 @@ autograd), up to float rounding; three things make it cheaper on a CPU:
 
 * **Hand-written backpropagation through time** (`gru_layer`): the forward pass is ATen's CPU
   GRU cell step for step (bit for bit the same hidden states as nn.GRU, tested); the backward pass
-  keeps one (n × 3H)·(3H × H) product per step and computes the weight gradient of all steps as
-  one matrix product, instead of autograd's graph of ~20 small nodes per step.
+  keeps one (n × 3H)·(3H × H) product per step (ATen's fused tanh/sigmoid derivative kernels for
+  the gates) and computes the weight gradient of all steps as one matrix product, instead of
+  autograd's graph of ~20 small nodes per step.
 * **Packed chunks**: rows are sorted by their length (the chunk's last real step + 1), so the
   steps after a chunk's last real step — MAPPO's no-op padding at a period's end — are not
   computed at all. Nothing before them depends on them (the GRU is causal), so this is exact.
@@ -17,10 +18,14 @@ autograd), up to float rounding; three things make it cheaper on a CPU:
   per-segment product (done once per segment instead of once per step) and a small per-step one
   over the remaining columns; μ and rstd depend only on the data and are computed once per
   update. The critic's joint projection over all U observations (4 240 columns on the basic map)
-  splits the same way.
+  splits the same way. When every packed row keeps one segment over the steps it runs (chunks
+  inside a period: MAPPO's 10-minute chunks of 30-minute periods), the static part is one
+  (rows × out) product broadcast over the chunk's steps (`_ColumnStaticNorm`), which writes the
+  (steps × rows × out) result once instead of gathering, copying and scaling it.
 
-The actor's rollout still runs nn.GRU step by step; the critic is evaluated once per rollout over
-whole episodes (`critic_values`) instead of once per step.
+The rollout records the actor's hidden states and log π_old from the numpy policy that acted
+(`rollout.collect(torch_actor=False)`), and the critic is evaluated once per rollout over whole
+episodes (`critic_values`) instead of once per step.
 """
 
 from __future__ import annotations
@@ -37,6 +42,10 @@ from dorl_runtime.coordinator.policy import RecurrentActor
 
 
 # -- one GRU layer with a hand-written backward ------------------------------------------------
+
+# ATen's fused derivative kernels (grad·(1 − y²), grad·y·(1 − y)): one pass each instead of two or three
+_tanh_backward = torch.ops.aten.tanh_backward.grad_input
+_sigmoid_backward = torch.ops.aten.sigmoid_backward.grad_input
 
 
 class _GRULayer(torch.autograd.Function):
@@ -78,39 +87,52 @@ class _GRULayer(torch.autograd.Function):
         L, N, H = y.shape
         dgi = dy.new_empty(L, N, 3 * H)  # d a_r, d a_z, d a_n: also d(W_hh·h + b_hh) but for its n part,
         dghn = dy.new_empty(L, N, H)  # which is d a_n·r
-        dh = dy.new_zeros(N, H)
         dy = dy.contiguous()
         w_rz, w_n = w_hh[: 2 * H], w_hh[2 * H :]
         need_h0 = ctx.needs_input_grad[1]
+        tmp = dy.new_empty(N, H)
+        bufs = (dy.new_empty(N, H), dy.new_empty(N, H))  # d h_(t−1), alternately
+        dh = dy[L - 1]  # d h_t: the output's gradient and what flows back from step t + 1
         for t in range(L - 1, -1, -1):
             n = counts[t]
             hp = (h0 if t == 0 else y[t - 1])[:n]
             rz, nt, hn = rz_all[t, :n], n_all[t, :n], hn_all[t, :n]
             r, z = rz[:, :H], rz[:, H:]
-            dht = dy[t, :n] + dh[:n]
-            dhz = dht * z  # h = n + z·(h_prev − n): d h_prev, direct part
-            dn = dht - dhz  # d n = dh·(1 − z)
-            d_n = torch.addcmul(dn, dn * nt, nt, value=-1.0, out=dgi[t, :n, 2 * H :])  # d a_n = d n·(1 − n²)
-            q = torch.sub(hp, nt).mul_(dht).mul_(z)  # dz·z
-            torch.addcmul(q, q, z, value=-1.0, out=dgi[t, :n, H : 2 * H])  # d a_z = dz·z·(1 − z)
-            q = torch.mul(d_n, hn).mul_(r)  # dr·r
-            torch.addcmul(q, q, r, value=-1.0, out=dgi[t, :n, :H])  # d a_r = dr·r·(1 − r)
+            d, g = dh[:n], dgi[t, :n]
+            # h = n + z·(h_prev − n), n = tanh(a_n), a_n = g_n + r·hn, r, z = σ(a_r), σ(a_z)
+            q = torch.addcmul(d, d, z, value=-1.0, out=tmp[:n])  # d n = dh·(1 − z)
+            d_n = _tanh_backward(q, nt, grad_input=g[:, 2 * H :])  # d a_n = d n·(1 − n²)
+            q = torch.sub(hp, nt, out=tmp[:n]).mul_(d)  # d z = dh·(h_prev − n)
+            _sigmoid_backward(q, z, grad_input=g[:, H : 2 * H])  # d a_z = d z·z·(1 − z)
+            q = torch.mul(d_n, hn, out=tmp[:n])  # d r = d a_n·hn
+            _sigmoid_backward(q, r, grad_input=g[:, :H])  # d a_r = d r·r·(1 − r)
             d_hn = torch.mul(d_n, r, out=dghn[t, :n])
-            if t > 0 or need_h0:
-                torch.addmm(dhz, dgi[t, :n, : 2 * H], w_rz, out=dh[:n]).addmm_(d_hn, w_n)
             if n < N:
                 dgi[t, n:] = 0.0
                 dghn[t, n:] = 0.0
-        # the weight gradient of all steps at once: dW = Σ_t dgh_tᵀ·h_(t−1)
+            if t > 0 or need_h0:
+                # d h_(t−1) = dy_(t−1) + dh·z + d a_rz·W_rz + d hn·W_n (a stopped row: dy_(t−1) alone)
+                nxt = bufs[t % 2]
+                if t > 0:
+                    torch.addcmul(dy[t - 1, :n], d, z, out=nxt[:n])
+                    nxt[n:] = dy[t - 1, n:]
+                else:
+                    torch.mul(d, z, out=nxt[:n])
+                    nxt[n:] = 0.0
+                nxt[:n].addmm_(g[:, : 2 * H], w_rz).addmm_(d_hn, w_n)
+                dh = nxt
+        # the weight gradient of all steps at once: dWᵀ = Σ_t h_(t−1)ᵀ·dgh_t (this orientation, and
+        # the bias gradient as a product with ones, run faster than dgh_tᵀ·h_(t−1) and a column sum)
         g_rz = dgi.reshape(L * N, 3 * H)[:, : 2 * H]
         g_n = dghn.reshape(L * N, H)
-        dw_rz, dw_n = g_rz[:N].t().mm(h0), g_n[:N].t().mm(h0)
+        dw_rz, dw_n = h0.t().mm(g_rz[:N]), h0.t().mm(g_n[:N])
         if L > 1:
             hp_all = y[:-1].reshape((L - 1) * N, H)
-            dw_rz.addmm_(g_rz[N:].t(), hp_all)
-            dw_n.addmm_(g_n[N:].t(), hp_all)
-        db = torch.cat([g_rz.sum(0), g_n.sum(0)])
-        return dgi, (dh if need_h0 else None), torch.cat([dw_rz, dw_n]), db, None
+            dw_rz.addmm_(hp_all.t(), g_rz[N:])
+            dw_n.addmm_(hp_all.t(), g_n[N:])
+        ones = dy.new_ones(L * N)
+        db = torch.cat([torch.mv(g_rz.t(), ones), torch.mv(g_n.t(), ones)])
+        return dgi, (dh if need_h0 else None), torch.cat([dw_rz, dw_n], 1).t(), db, None
 
 
 def gru_layer(gi: torch.Tensor, h0: torch.Tensor, w_hh: torch.Tensor, b_hh: torch.Tensor,
@@ -124,6 +146,28 @@ def gru_layer(gi: torch.Tensor, h0: torch.Tensor, w_hh: torch.Tensor, b_hh: torc
     return _GRULayer.apply(gi, h0, w_hh, b_hh, c)
 
 
+class _Linear(torch.autograd.Function):
+    """x·Wᵀ + b for a tall x (rows × in), as torch's addmm, with a backward that computes the
+    weight gradient as (xᵀ·dy)ᵀ and the bias gradient as dyᵀ·1: for MAPPO's 30 720 × 64 inputs
+    these run faster than autograd's dyᵀ·x and column sum."""
+
+    @staticmethod
+    def forward(ctx, x, w, b):
+        ctx.save_for_backward(x, w)
+        return torch.addmm(b, x, w.t())
+
+    @staticmethod
+    def backward(ctx, dy):
+        x, w = ctx.saved_tensors
+        dx = dy.mm(w) if ctx.needs_input_grad[0] else None
+        return dx, x.t().mm(dy).t(), torch.mv(dy.t(), dy.new_ones(len(dy)))
+
+
+def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """x·Wᵀ + b of (rows, in) inputs: torch.addmm's values, a faster backward (`_Linear`)."""
+    return _Linear.apply(x, w, b)
+
+
 def gru_stack(gru: nn.GRU, gi0: torch.Tensor, h0: torch.Tensor, counts: Sequence[int] | None = None) -> list[torch.Tensor]:
     """The layers of `gru` from the first layer's input gates gi0 (L, N, 3H) and h0 (layers, N,
     H); every layer's outputs (L, N, H), the last one first-class (what the head reads)."""
@@ -132,7 +176,7 @@ def gru_stack(gru: nn.GRU, gi0: torch.Tensor, h0: torch.Tensor, counts: Sequence
     ys = [gru_layer(gi0, h0[0], gru.weight_hh_l0, gru.bias_hh_l0, counts)]
     for k in range(1, gru.num_layers):
         w_ih, b_ih = getattr(gru, f"weight_ih_l{k}"), getattr(gru, f"bias_ih_l{k}")
-        gi = torch.addmm(b_ih, ys[-1].reshape(L * N, H), w_ih.t()).reshape(L, N, 3 * H)
+        gi = linear(ys[-1].reshape(L * N, H), w_ih, b_ih).reshape(L, N, 3 * H)
         ys.append(gru_layer(gi, h0[k], getattr(gru, f"weight_hh_l{k}"), getattr(gru, f"bias_hh_l{k}"), counts))
     return ys
 
@@ -237,18 +281,57 @@ class Rows:
     inv: torch.Tensor  # (rows,) index into `static` of each row
     dyn: torch.Tensor  # (rows, Dd' + 1) dynamic columns and −μ
     rstd: torch.Tensor  # (*shape,)
+    # (N,) for (L, N) packed rows whose every column keeps one segment over the steps it runs (a
+    # chunk inside one period, MAPPO's case): each column's index into `static`, else None. The
+    # projections then give the steps past a column's count (which no GRU reads) that segment too.
+    col_inv: torch.Tensor | None = None
 
 
-def _rows(seg, static, dyn, rstd, idx) -> Rows:
+def _rows(seg, static, dyn, rstd, idx, counts=None) -> Rows:
     s = seg[idx]
     used, inv = torch.unique(s, return_inverse=True)
     d = dyn[idx]
-    return Rows(tuple(s.shape), static[used], inv.reshape(-1), d.reshape(-1, d.shape[-1]), rstd[idx])
+    col_inv = None
+    if counts is not None:
+        L, N = inv.shape
+        running = torch.arange(N)[None, :] < torch.as_tensor(list(counts))[:, None]
+        if bool(((inv == inv[:1]) | ~running).all()):
+            col_inv = inv[0].contiguous()
+    return Rows(tuple(s.shape), static[used], inv.reshape(-1), d.reshape(-1, d.shape[-1]), rstd[idx], col_inv)
 
 
-def agent_rows(so: SegmentedObs, times, envs, agents) -> Rows:
-    """The agent steps (time, env, agent), index tensors of one shape."""
-    return _rows(so.seg, so.static, so.dyn, so.rstd, (times, envs, agents))
+class _ColumnStaticNorm(torch.autograd.Function):
+    """rstd·(S[n] + x·W_dynᵀ) + shift over (L, N) steps whose static part S (N, out) is the same
+    for all L steps of column n — `_segmented_linear` with a layer norm, computed as
+    (rstd·S + shift) + (rstd·x)·W_dynᵀ: one pass over the (L, N, out) output besides the product
+    (instead of a gather, a copy and a scaling pass), and a backward that reduces the output's
+    gradient over the L steps once per column instead of scattering it row by row."""
+
+    @staticmethod
+    def forward(ctx, S, w_dyn, shift, dyn, rstd):
+        L, N = rstd.shape
+        xs = dyn * rstd.reshape(L * N, 1)  # the dynamic columns (and −μ), scaled
+        out = torch.addcmul(shift, rstd[..., None], S[None], out=S.new_empty(L, N, S.shape[1]))
+        out.view(L * N, -1).addmm_(xs, w_dyn.t())
+        ctx.save_for_backward(xs, rstd)
+        return out
+
+    @staticmethod
+    def backward(ctx, dout):
+        xs, rstd = ctx.saved_tensors
+        L, N = rstd.shape
+        dout = dout.contiguous()
+        d2 = dout.view(L * N, -1)
+        dS = dout[0] * rstd[0, :, None]
+        for t in range(1, L):
+            dS.addcmul_(dout[t], rstd[t, :, None])
+        return dS, xs.t().mm(d2).t(), torch.mv(d2.t(), d2.new_ones(L * N)), None, None
+
+
+def agent_rows(so: SegmentedObs, times, envs, agents, counts: Sequence[int] | None = None) -> Rows:
+    """The agent steps (time, env, agent), index tensors of one shape; `counts`, for (L, N) packed
+    rows, as in `gru_layer` (the rows running at each step: only their steps need be exact)."""
+    return _rows(so.seg, so.static, so.dyn, so.rstd, (times, envs, agents), counts)
 
 
 def swarm_rows(so: SegmentedObs, times, envs) -> Rows:
@@ -271,6 +354,9 @@ def _segmented_linear(weight, bias, norm, Ds, rows: Rows):
     else:
         wg, shift = weight, bias
         w_dyn = torch.cat([wg[:, Ds:], torch.zeros_like(wg[:, :1])], 1)
+    if Ds and norm is not None and rows.col_inv is not None:
+        S = torch.index_select(rows.static @ wg[:, :Ds].t(), 0, rows.col_inv)
+        return _ColumnStaticNorm.apply(S, w_dyn, shift, rows.dyn, rows.rstd)
     if Ds:
         base = torch.index_select(rows.static @ wg[:, :Ds].t(), 0, rows.inv)
         raw = torch.addmm(base, rows.dyn, w_dyn.t())

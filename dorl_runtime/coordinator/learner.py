@@ -272,7 +272,7 @@ class PPOLearner:
                                                      dtype=np.float32))
                 x = bptt.critic_inputs(self.critic, b.rows, b.swarm_rows, b.col, Ds)
                 Lp, N = x.shape[:2]
-                gi = torch.addmm(gc.bias_ih_l0, x.reshape(Lp * N, H), gc.weight_ih_l0.t()).reshape(Lp, N, 3 * H)
+                gi = bptt.linear(x.reshape(Lp * N, H), gc.weight_ih_l0, gc.bias_ih_l0).reshape(Lp, N, 3 * H)
                 values = self.critic.head(bptt.gru_stack(gc, gi, b.critic_h0, b.counts)[-1])[..., 0]
                 steps = (b.row_times, b.row_envs, b.row_agents)
                 critic_loss = value_loss(values, t_val[steps], target, cfg.clip, cfg.huber_delta, cfg.value_clip,
@@ -348,11 +348,11 @@ class PPOLearner:
                 rows = e[col] * U + agents  # the packed rows' rows in the rollout
                 row_times, row_envs = torch.from_numpy(times[:, col]), torch.from_numpy(envs[:, col])
                 row_agents = torch.from_numpy(agents)[None, :].expand(Lp, len(perm))
+                counts = [int((length[perm] > t).sum()) for t in range(Lp)]
                 yield _Packed(
-                    times=times, envs=envs, step_mask=step_mask, perm=perm,
-                    counts=[int((length[perm] > t).sum()) for t in range(Lp)],
+                    times=times, envs=envs, step_mask=step_mask, perm=perm, counts=counts,
                     row_times=row_times, row_envs=row_envs, row_agents=row_agents,
-                    rows=bptt.agent_rows(so, row_times, row_envs, row_agents),
+                    rows=bptt.agent_rows(so, row_times, row_envs, row_agents, counts),
                     swarm_rows=bptt.swarm_rows(so, torch.from_numpy(times), torch.from_numpy(envs)),
                     col=torch.from_numpy(col),
                     mask=torch.from_numpy(np.ascontiguousarray(step_mask.reshape(Lp, B * U)[:, perm])),

@@ -21,7 +21,9 @@ paper's γ = 0.95).
 **Training speed.** `build_mappo_trainer` resolves `learner.recurrent_kernel = auto` to the
 `bptt` kernel (coordinator/bptt.py): the same update, computed with packed chunks (no work on
 padded minutes), a hand-written backward through time and the period observation's projection
-done once per period (`obs_static_dims`: its first 199 columns are constant over a period).
+done once per period (`obs_static_dims`: its first 199 columns are constant over a period). Its
+rollouts take the actor's hidden states and log π_old from the numpy policy that acts (no torch
+actor step per minute) and the critic's values from one pass after the rollout.
 
 Evaluation flies the exported numpy actor greedily (most likely action), exactly like DO-RL's,
 on the evaluation split (`evaluators.MappoEvaluator`); `dorl evaluate --method mappo` without

@@ -6,7 +6,10 @@ policy a drone ships (`NumpyPolicy`, row-independent), drone u of episode e samp
 with its own uniform `env.streams.action_uniform(seed_e, u, t)` (`action_uniforms` draws them
 all at once). So a swarm of drone processes, each knowing only its id and the episode seed,
 picks exactly the actions of `dorl train`. The torch actor runs alongside for what PPO needs of
-it: hidden states and log π_old of those actions.
+it: hidden states and log π_old of those actions — or, with `torch_actor=False` (the bptt kernel,
+MAPPO), the numpy policy that acted records them itself (its float64 states and probabilities,
+rounded to float32: the torch actor's up to float rounding), which saves a second forward pass
+per step.
 """
 
 from __future__ import annotations
@@ -60,14 +63,14 @@ class Rollout:
 
 def policy_actions(
     policy: NumpyPolicy, obs: np.ndarray, state: np.ndarray, uniforms: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(E, U) actions of the numpy policy on (E, U, D) observations, sampled with the (E, U)
-    uniforms (the most likely action with None), and the next state."""
+    uniforms (the most likely action with None), the next state and the (E·U, A) probabilities."""
     E, U, _ = obs.shape
     ids = np.tile(np.arange(U), E) if policy.agent_ids else None
     flat = None if uniforms is None else uniforms.reshape(E * U)
-    actions, _, state = policy.act(obs.reshape(E * U, -1), state, ids=ids, uniforms=flat)
-    return actions.reshape(E, U), state
+    actions, probs, state = policy.act(obs.reshape(E * U, -1), state, ids=ids, uniforms=flat)
+    return actions.reshape(E, U), state, probs
 
 
 @torch.no_grad()
@@ -78,10 +81,14 @@ def collect(
     seeds: Sequence[int],
     sample: bool,
     timings: dict[str, float] | None = None,
+    torch_actor: bool = True,
 ) -> Rollout:
     """Run one episode in each of len(seeds) envs with the current actor (sampling each drone's
     action from its own stream, or the most likely action when not `sample`) and record
-    everything PPO needs."""
+    everything PPO needs; `torch_actor=False`: the hidden states and log π_old from the numpy
+    policy that acted instead of a torch actor step (module docstring)."""
+    if not torch_actor and critic is not None:
+        raise ValueError("torch_actor=False records no critic values: pass critic=None (fill them in later)")
     t_policy = 0.0
     t_env = 0.0
     t0 = time.perf_counter()
@@ -96,8 +103,14 @@ def collect(
     episodes: list[dict[str, Any]] = [{} for _ in range(E)]
     for t in range(env.horizon):
         t0 = time.perf_counter()
-        actions, state = policy_actions(policy, obs, state, action_uniforms(seeds, U, t) if sample else None)
-        ha, hc = network_step(actor, critic, obs, actions, ha, hc, rec)
+        if torch_actor:
+            actions, state, _ = policy_actions(policy, obs, state, action_uniforms(seeds, U, t) if sample else None)
+            ha, hc = network_step(actor, critic, obs, actions, ha, hc, rec)
+        else:
+            rec["ah"].append(state.astype(np.float32))
+            actions, state, probs = policy_actions(policy, obs, state, action_uniforms(seeds, U, t) if sample else None)
+            taken = np.take_along_axis(probs, actions.reshape(-1, 1), -1).reshape(E, U)
+            rec["logp"].append(np.log(taken).astype(np.float32))
         t_policy += time.perf_counter() - t0
         t0 = time.perf_counter()
         res = env.step(actions)

@@ -290,7 +290,9 @@ class Trainer:
         seeds = [episode_seed(cfg.seed, episode + i) for i in range(n)]
         t0 = time.perf_counter()
         critic = None if self.learner.critic_after_rollout() else self.learner.critic
-        ro = collect(self.env, self.learner.actor, critic, seeds, sample=True, timings=self.timings)
+        # the bptt kernel takes the actor's states and log π_old from the numpy policy that acted
+        ro = collect(self.env, self.learner.actor, critic, seeds, sample=True, timings=self.timings,
+                     torch_actor=critic is not None)
         return ro, time.perf_counter() - t0
 
     def iterate(self) -> dict[str, Any]:

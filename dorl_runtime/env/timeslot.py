@@ -36,6 +36,11 @@ class TimeslotWorld:
         self.neighbour = np.where(inside, nr * g.cols + nc, np.arange(self.N)[:, None])
         self.home_m = g.station_to_cell[g.nearest_station, np.arange(self.N)]
         self.home_min = np.ceil(self.home_m / pm.speed_mps / 60.0 - 1e-9).astype(np.int64)
+        # per-minute lookups, precomputed (the same divisions, so the same values)
+        self.leg_s = g.cell_distance / pm.speed_mps  # seconds to fly from cell a to cell b
+        self.home_s = self.home_m / pm.speed_mps  # seconds from a cell back to its station
+        self._u = np.arange(self.U)
+        self._zero_rewards = np.zeros(self.U)
 
     @property
     def obs_dim(self) -> int:
@@ -53,11 +58,18 @@ class TimeslotWorld:
         w = self.world
         self.minute = 0
         self.cell = w.grid.station_cells[w.stations].copy()
+        self.start_cell = self.cell.copy()
         self.flight_s = np.zeros(self.U)
         self.active = np.ones(self.U, dtype=bool)
-        self.sensed: list[list[int]] = [[] for _ in range(self.U)]
-        self.visits: list[list[int]] = [[int(c)] for c in self.cell]
+        # per minute: which drones sensed and which moved (and the cell they sensed or moved to);
+        # the period's sensed indices and visited cells are read from these at its end
+        self._sensed_log: list[np.ndarray] = []
+        self._moved_log: list[np.ndarray] = []
+        self._cell_log: list[np.ndarray] = []
         self.period_obs = w.observations()
+        # the observation's constant part: DO-RL's period observation, then the cell one-hot
+        self._obs = np.zeros((self.U, self.obs_dim), dtype=np.float32)
+        self._obs[:, : w.obs_dim] = self.period_obs
 
     def _spent_j(self, flight_s: np.ndarray, minutes: np.ndarray | int) -> np.ndarray:
         pm = self.world.power
@@ -65,11 +77,12 @@ class TimeslotWorld:
 
     def observations(self) -> np.ndarray:
         """Period observation of DO-RL + current cell one-hot + minute/S + energy spent."""
-        pos = np.zeros((self.U, self.N), dtype=np.float32)
-        pos[np.arange(self.U), self.cell] = 1.0
-        spent = self._spent_j(self.flight_s, self.minute) / self.world.power.battery_j
-        extra = np.stack([np.full(self.U, self.minute / self.S), spent], axis=1).astype(np.float32)
-        return np.concatenate([self.period_obs, pos, extra], axis=1)
+        obs = self._obs.copy()
+        D0 = self.world.obs_dim
+        obs[self._u, D0 + self.cell] = 1.0
+        obs[:, -2] = np.float32(self.minute / self.S)
+        obs[:, -1] = (self._spent_j(self.flight_s, self.minute) / self.world.power.battery_j).astype(np.float32)
+        return obs
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, PeriodOutcome | None]:
         """One minute. Returns rewards (U,) — non-zero only at a period's end — and the
@@ -77,52 +90,49 @@ class TimeslotWorld:
         acts = np.asarray(actions, dtype=np.int64)
         if acts.shape != (self.U,) or acts.min() < 0 or acts.max() >= N_ACTIONS:
             raise ValueError(f"need one action in 0..8 per drone ({self.U}), got {actions!r}")
-        g, pm = self.world.grid, self.world.power
-        target = self.neighbour[self.cell, acts]
-        move = (target != self.cell) & self.active
-        leg_s = np.where(move, g.cell_distance[self.cell, target] / pm.speed_mps, 0.0)
+        cell = self.cell
+        target = self.neighbour[cell, acts]
+        move = (target != cell) & self.active
+        leg_s = np.where(move, self.leg_s[cell, target], 0.0)
         # A drone may take this minute only if it can still return home afterwards in time
         # and within the usable battery; otherwise it heads home now.
-        new_cell = np.where(move, target, self.cell)
+        new_cell = np.where(move, target, cell)
         after_flight = self.flight_s + leg_s
-        ret_s = self.home_m[new_cell] / pm.speed_mps
         ret_min = self.home_min[new_cell]
         fits_time = self.minute + 1 + ret_min <= self.S
-        fits_energy = self._spent_j(after_flight + ret_s, self.minute + 1 + ret_min) <= self.usable_j + 1e-6
+        fits_energy = self._spent_j(after_flight + self.home_s[new_cell], self.minute + 1 + ret_min) <= self.usable_j + 1e-6
         ok = self.active & fits_time & fits_energy
-        for u in np.flatnonzero(ok & ~move):
-            self.sensed[u].append(int(self.cell[u]) * self.S + self.minute)
-        for u in np.flatnonzero(ok & move):
-            self.visits[u].append(int(new_cell[u]))
-        self.cell = np.where(ok, new_cell, self.cell)
+        self._sensed_log.append(ok & ~move)
+        self._moved_log.append(ok & move)
+        self._cell_log.append(new_cell)  # = the current cell where a drone senses
+        self.cell = np.where(ok, new_cell, cell)
         self.flight_s = np.where(ok, after_flight, self.flight_s)
         self.active &= ok
         self.minute += 1
         if self.minute < self.S and self.active.any():
             # inactive drones have already headed home; their airtime is fixed below
-            return np.zeros(self.U), None
+            return self._zero_rewards.copy(), None
         return self._end_period()
 
     def _end_period(self) -> tuple[np.ndarray, PeriodOutcome]:
         g, pm = self.world.grid, self.world.power
+        sensed, moved, cells = np.stack(self._sensed_log), np.stack(self._moved_log), np.stack(self._cell_log)
+        ones = cells * self.S + np.arange(len(cells))[:, None]  # (minutes, U) sensed index n·S + s
         # Each drone's airtime: the minutes it acted (flying or sensing), then the way home.
-        acted = np.array([self._acted_minutes(u) for u in range(self.U)])
+        acted = (sensed | moved).sum(0)
         ret_s = self.home_m[self.cell] / pm.speed_mps
         airtime = acted + self.home_min[self.cell]
         flight = self.flight_s + ret_s
         cost = self._spent_j(flight, airtime) / pm.battery_j
         dest = g.nearest_station[self.cell]
         ex = Execution(
-            ones=tuple(np.array(s, dtype=np.int32) for s in self.sensed),
+            ones=tuple(ones[sensed[:, u], u].astype(np.int32) for u in range(self.U)),
             cost=cost,
             dest=dest.astype(np.int64),
-            visits=tuple(np.array(v) for v in self.visits),
+            visits=tuple(np.concatenate([self.start_cell[u : u + 1], cells[moved[:, u], u]]).astype(np.int64)
+                         for u in range(self.U)),
         )
         out = self.world.execute(ex)
         if not self.world.done:
             self._start_period()
         return out.rewards, out
-
-    def _acted_minutes(self, u: int) -> int:
-        # sensing minutes + moves taken (each move is one minute)
-        return len(self.sensed[u]) + len(self.visits[u]) - 1
