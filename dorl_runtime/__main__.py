@@ -1,5 +1,3 @@
-import sys
+from dorl_runtime.cli.main import entry
 
-from dorl_runtime.cli.main import main
-
-sys.exit(main())
+entry()

@@ -122,3 +122,28 @@ def test_deferred_options_parse_as_before():
     assert callable(args.func)
     args = build_parser().parse_args(["--log-json", "demo", "--seeds", "2"])
     assert args.log_json and args.seeds == 2 and args.methods == "do-rl,epos,mappo,greedy" and callable(args.func)
+
+
+_ENTRY_AFTER_TORCH = (
+    "import atexit, sys\n"
+    "import torch\n"
+    "atexit.register(lambda: print('exit handlers ran', flush=True))\n"
+    "sys.argv = ['dorl', *sys.argv[1:]]\n"
+    "from dorl_runtime.cli.main import entry\n"
+    "entry()\n"
+)
+
+
+@pytest.mark.parametrize(("args", "status"), [(["config", "check", "--set", "periods=4"], 0),
+                                               (["config", "check", "--set", "stations=7"], 2)])
+def test_a_process_that_imported_torch_runs_its_exit_handlers_and_keeps_its_status(args, status):
+    # GIVEN a `dorl` process that imported torch (it leaves without the interpreter's teardown)
+    proc = subprocess.run([sys.executable, "-c", _ENTRY_AFTER_TORCH, *args], capture_output=True, text=True,
+                          timeout=120)
+    # THEN its exit handlers ran, what it printed came out, and its exit status is the command's
+    assert proc.returncode == status, proc.stderr
+    assert proc.stdout.rstrip().endswith("exit handlers ran")
+    if status == 0:
+        assert json.loads(proc.stdout.rsplit("exit handlers ran", 1)[0])["periods"] == 4
+    else:
+        assert "stations=7" in proc.stderr

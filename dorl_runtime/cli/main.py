@@ -10,7 +10,10 @@ torch, matplotlib) inside its `run`, so `dorl --help` and `dorl CMD --help` stay
 from __future__ import annotations
 
 import argparse
+import atexit
+import os
 import sys
+import threading
 from collections.abc import Sequence
 
 from dorl_runtime.cli import (
@@ -63,6 +66,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The `dorl` process: `main`, then exit. A process that imported torch leaves without the
+    interpreter's module teardown, which costs about 0.75 s of CPU there (torch's thousands of
+    objects freed one by one) and delays every `dorl train` and learner's exit by as much; the
+    exit handlers still run first (logs flushed, worker processes joined, temporary folders
+    removed). Not for in-process callers of `main`: it ends the process."""
+    code = main()
+    if "torch" in sys.modules and not any(t.is_alive() and not t.daemon for t in threading.enumerate()
+                                          if t is not threading.main_thread()):
+        atexit._run_exitfuncs()
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: the exit status still tells
+            pass
+        os._exit(code)
+    sys.exit(code)
+
+
 def _config_errors() -> tuple[type[Exception], ...]:
     """config.py's ConfigError where the command loaded config.py (only then can one be raised):
     the commands that never read a scenario (agent, router, swarm) do not pay its pydantic (~0.25 s)."""
@@ -71,4 +93,4 @@ def _config_errors() -> tuple[type[Exception], ...]:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
