@@ -98,7 +98,10 @@ def _random_vector(rng, kind: str, dim: int) -> np.ndarray:
     return v
 
 
-def test_analytic_message_sizes_equal_the_encoded_sizes():
+@pytest.mark.parametrize("scalar_rows", [0, 4], ids=["arrays", "row-by-row"])
+def test_analytic_message_sizes_equal_the_encoded_sizes(monkeypatch, scalar_rows):
+    # both ways `vector_sizes` finishes (array formulas for many rows, plain Python for a few)
+    monkeypatch.setattr(wire_size, "_SCALAR_ROWS", scalar_rows)
     rng = np.random.default_rng(11)
     kinds = ("zero", "ones", "int", "float", "mixed", "huge")
     seen = set()
@@ -128,3 +131,22 @@ def test_fast_path_byte_count_equals_the_cores_encoded_bytes():
         problem = random_problem(21, 5, 300, kind=kind, seed=seed, ids=tuple(range(first, first + 42, 2)))
         config = EposConfig(global_cost="var", iterations=6, seed=seed)
         assert run_fast(problem, config, measure_bytes=True).bytes == run_cores(problem, config).bytes
+
+
+@pytest.mark.parametrize("rows", [1, 2, 5, 6, 7, 40])
+def test_reference_recomputation_sums_left_to_right(rows):
+    # the default path's exact recomputations stand in for the reference's `for` loop: each row
+    # must be added strictly left to right, whichever layout `_left_to_right` picks for its size
+    from dorl_runtime.epos.fast_sparse import _left_to_right
+
+    rng = np.random.default_rng(rows)
+    # magnitudes spread over many binades: reordering the additions changes the last bits
+    terms = rng.random((rows, 1920)) * 10.0 ** rng.integers(-8, 8, (rows, 1920))
+    loop = []
+    for row in terms.tolist():
+        total = 0.0
+        for t in row:
+            total += t
+        loop.append(total)
+    assert _left_to_right(terms).tolist() == loop
+    assert np.sum(terms, axis=1).tolist() != loop  # numpy's pairwise sum would not do

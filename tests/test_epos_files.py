@@ -128,3 +128,18 @@ def test_default_selects_what_exact_selects_through_convergence(tmp_path, kind, 
     assert fast.global_cost == exact.global_cost
     assert fast.local_cost == exact.local_cost and fast.unfairness == exact.unfairness
     assert (fast.messages, fast.bytes) == (exact.messages, exact.bytes)
+
+
+@pytest.mark.parametrize("scan_rows", [0, 10**6], ids=["dims-first", "row-scan"])
+def test_recomputations_select_the_same_in_either_layout(tmp_path, monkeypatch, scan_rows):
+    # the default recomputes near ties either row by row or laid out dims-first (var from its
+    # bases repeated per agent), by how many there are: both must add left to right, as --exact
+    import dorl_runtime.epos.fast_sparse as fast_sparse
+
+    monkeypatch.setattr(fast_sparse, "_SCAN_ROWS", scan_rows)
+    data = read_dataset(_ties_dataset(tmp_path, "ones", 31, 24, 150, 4))
+    for cost in ("var", "epos-rmse", "xcorr", "rss"):
+        config = EposConfig(global_cost=cost, iterations=12, arithmetic="reference", seed=1)
+        exact = GenericRun(data.problem(), config).run(measure_bytes=False, run=0)
+        fast = run_fast(data.problem(sparse=True), config)
+        assert fast.selected == exact.selected and fast.global_cost == exact.global_cost

@@ -45,7 +45,7 @@ def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = 
         sparse = SparseRun(problem, config)
         if measure_bytes:
             d, count = problem.dim, _ByteCount(sparse.order, sparse.tree, run)
-            sparse.on_iteration = lambda r, it, G, gd, gq: count(it, int(r.n_sent[0]), r.new[: r.u, :d])
+            sparse.on_iteration = lambda r, it, G, gd, gq: count(it, int(r.n_sent[0]), r.new[: r.u, :d], r.sel_sent)
         return sparse.run()
     return GenericRun(problem, config).run(measure_bytes=measure_bytes, run=run)
 
@@ -191,20 +191,32 @@ class _ByteCount:
                               for p in range(1, tree.size))
         self.last: np.ndarray | None = None  # last iteration's responses and their sizes: most repeat
         self.sizes = np.zeros(tree.size, dtype=np.int64)
+        # heap order puts the nodes with children first: positions n_inner… are the leaves, whose
+        # response is their plan alone, so a leaf that kept its plan index sent the same vector
+        self.n_inner = int((tree.n_children > 0).sum())
+        self.last_sel: np.ndarray | None = None
 
-    def __call__(self, it: int, agents: int, responses: np.ndarray) -> int:
+    def __call__(self, it: int, agents: int, responses: np.ndarray, selected: np.ndarray | None = None) -> int:
         """Bytes of iteration `it`; `responses` (U, D) holds the subtrees' responses by heap
-        position as sent up, so row 0, the root's, is the global response sent down."""
+        position as sent up, so row 0, the root's, is the global response sent down;
+        `selected`, each position's plan index, lets the leaves be compared by index alone."""
         if self.count == 0:
             return 0
         if self.last is None:
             self.last = responses.copy()
             self.sizes[:] = wire_size.vector_sizes(responses)
         else:
-            changed = (~(responses == self.last).all(axis=1)).nonzero()[0]
+            if selected is None or self.last_sel is None:
+                changed = (~(responses == self.last).all(axis=1)).nonzero()[0]
+            else:  # a leaf whose index changed may still send an equal vector: sized again, the same
+                m = self.n_inner
+                changed = np.concatenate([(~(responses[:m] == self.last[:m]).all(axis=1)).nonzero()[0],
+                                          m + (selected[m:] != self.last_sel[m:]).nonzero()[0]])
             if changed.size:
                 self.last[changed] = responses[changed]
                 self.sizes[changed] = wire_size.vector_sizes(self.last[changed])
+        if selected is not None:
+            self.last_sel = selected.copy()
         per = wire_size.int_size(it)
         ups = self.up_fixed + self.count * per + int(self.sizes[1:].sum())
         downs = self.down_fixed + self.count * (per + wire_size.int_size(agents) + int(self.sizes[0]))

@@ -61,16 +61,21 @@ def reference_mode_fits(problem: EposProblem, config: EposConfig) -> bool:
 def _left_to_right(rows: np.ndarray) -> np.ndarray:
     """Each row's sum, added left to right as the reference's loop adds (`np.sum` is pairwise).
 
-    A few rows are scanned as they lie; more are laid out dims-first, where numpy's reduction
-    over axis 0 adds row after row, vectorised across the candidates (never a single column:
-    that one numpy sums pairwise).
+    A few rows are scanned as they lie; more are laid out dims-first (`_top_to_bottom`).
     """
-    if rows.shape[0] <= _SCAN_ROWS:
+    if rows.shape[0] <= max(_SCAN_ROWS, 1):
         return np.add.accumulate(rows, axis=1)[:, -1]
-    return np.add.reduce(np.ascontiguousarray(rows.T), axis=0)
+    return _top_to_bottom(np.ascontiguousarray(rows.T))
 
 
-_SCAN_ROWS = 6  # below this many candidates a row scan beats the dims-first reduction
+def _top_to_bottom(cols: np.ndarray) -> np.ndarray:
+    """Each column's sum of a C-contiguous (D, M) array, M ≥ 2, added top to bottom: numpy's
+    reduction over axis 0 adds row after row, vectorised across the columns (a single column,
+    one contiguous run, it would sum pairwise)."""
+    return np.add.reduce(cols, axis=0)
+
+
+_SCAN_ROWS = 6  # up to this many candidates a row scan beats the dims-first reduction
 
 
 def _unique(keys: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
@@ -104,11 +109,15 @@ class _Group:
         self.gather_idx = idx + (np.arange(b - a) * width)[:, None, None]
         self.scatter_idx = self.gather_idx + a * width
         self.ext = np.zeros((b - a, width))  # the base, with a scratch column that stays 0
+        # last iteration's bases: the two buffers swap every iteration, so that finding the agents
+        # whose base changed copies nothing; NaN never equals a base: at first every one changed
+        self.ext_prev = np.zeros((b - a, width))
+        self.ext_prev[:, :dim] = np.nan
         # reference-arithmetic costs of plans already recomputed, valid while the agent's base is
-        # the one they were computed on (a converged tree repeats its bases iteration after iteration)
-        self.cache_base = np.full((b - a, dim), np.nan)  # NaN never equals a base: starts stale
+        # the one they were computed on (a converged tree repeats its bases iteration after
+        # iteration): `_plans` clears a row whenever its base differs from the last iteration's
         self.cache_vals = np.full(batch.s1.shape, np.nan)
-        self.obj, self.obj_base = None, np.full((b - a, dim), np.nan)  # the last objective and its bases
+        self.obj = None  # the last iteration's objective (unweighted runs)
 
 
 class SparseRun:
@@ -240,7 +249,7 @@ class SparseRun:
             kept = self.all_kept if fresh else appr_ext[self.path].all(axis=1)
             res.messages += 2 * (u - 1)
             if self.on_iteration is not None:  # before the reverts overwrite what was sent
-                self.kept_last, self.new, self.n_sent, self.final = kept, new, n, final
+                self.kept_last, self.new, self.n_sent, self.final, self.sel_sent = kept, new, n, final, sel
                 res.bytes += self.on_iteration(self, it, G, gd, gq)
             held, spare = new, held_prev
             if not fresh:
@@ -347,13 +356,7 @@ class SparseRun:
     def _plan_costs(self, gr: _Group, s1, s2, bs: np.ndarray, ls: np.ndarray) -> np.ndarray:
         """Reference-arithmetic global costs of plans ls of agents bs, from the group's cache
         where the agent's base is unchanged since they were computed."""
-        D = self.dim
-        rows = _unique(bs, gr.b - gr.a)[0]
-        stale = rows[~(gr.ext[rows, :D] == gr.cache_base[rows]).all(axis=1)]
-        if stale.size:
-            gr.cache_base[stale] = gr.ext[stale, :D]
-            gr.cache_vals[stale] = np.nan
-        vals = gr.cache_vals[bs, ls]
+        vals = gr.cache_vals[bs, ls]  # (`_plans` has cleared the rows whose base changed)
         todo = np.isnan(vals).nonzero()[0]
         if todo.size:
             tb, tl = bs[todo], ls[todo]
@@ -368,24 +371,34 @@ class SparseRun:
     def _plan_variances(self, gr: _Group, bs: np.ndarray, ls: np.ndarray, s1: np.ndarray) -> np.ndarray:
         """The reference's var of plans ls of agents bs on their bases.
 
-        `_java_var` sums (x_i − μ)² left to right, μ = Σx / D. Near ties share Σx, so their
-        candidates share μ: per (agent, μ) the terms (base_i − μ)² are formed once, and each
-        candidate's terms are those with its plan's few entries replaced by (base_i + p_i − μ)²,
-        each computed as the reference computes it (x_i is an exact integer either way).
+        `_java_var` sums (x_i − μ)² left to right, μ = Σx / D (Σx is exact: the moments'). Each
+        candidate's terms are its base's (base_i − μ)² with its plan's few entries replaced by
+        (base_i + p_i − μ)², each computed as the reference computes it (x_i is an exact integer
+        either way), so the plan is never added to the whole row. More than a few candidates are
+        laid out dims-first from the start: each agent's base transposed once and repeated for
+        its candidates (contiguous when bs is nondecreasing, as `nonzero` gives it), which spares
+        transposing every candidate's row. (Forming the terms once per agent and μ instead costs
+        more than it saves: a decision's candidates are a few dozen, of a few agents each.)
         """
-        batch, D, n = gr.batch, self.dim, float(self.dim)
-        width = gr.b - gr.a
-        keys, inv = np.unique(s1.astype(np.int64) * width + bs, return_inverse=True)  # (Σx, agent) pairs
-        rows, means = keys % width, (keys // width).astype(np.float64) / n
-        terms = gr.ext[rows, : D + 1] - means[:, None]  # with the scratch column D, where padding lands
-        terms *= terms
-        terms = terms[inv]  # each candidate's terms as if its plan were 0
+        batch, D, n, m = gr.batch, self.dim, float(self.dim), bs.size
+        means = s1 / n
         cols = gr.local_idx[bs, ls]  # (M, K), padded with D
         x = gr.ext[bs[:, None], cols] + (1.0 if batch.val is None else batch.val[bs, ls])
-        x -= means[inv][:, None]
+        x -= means[:, None]
         x *= x
-        terms[np.arange(bs.size)[:, None], cols] = x
-        return _left_to_right(terms[:, :D]) / n
+        if m <= max(_SCAN_ROWS, 1) or not (bs[1:] >= bs[:-1]).all():  # (any order: row by row)
+            terms = gr.ext[bs, : D + 1]  # a copy, with the scratch column D, where padding lands
+            terms -= means[:, None]
+            terms *= terms
+            terms[np.arange(m)[:, None], cols] = x
+            return _left_to_right(terms[:, :D]) / n
+        counts = np.bincount(bs)
+        agents = counts.nonzero()[0]
+        terms = np.repeat(np.ascontiguousarray(gr.ext[agents, : D + 1].T), counts[agents], axis=1)  # (D + 1, M)
+        terms -= means
+        terms *= terms
+        terms[cols, np.arange(m)[:, None]] = x
+        return _top_to_bottom(terms[:D]) / n
 
     def _plan_vectors(self, gr: _Group, bs: np.ndarray, ls: np.ndarray) -> np.ndarray:
         """The responses base + p of plans ls of agents bs, one a row (M, D); exact integers."""
@@ -471,20 +484,23 @@ class SparseRun:
 
     def _plans(self, gr: _Group, G, held_prev, agg, prev_agg, gd, gq, prev_sel, n, sel, new) -> None:
         """`kernels.plan_objective` and `subtree_response` for the group, from moments and gathers."""
+        gr.ext, gr.ext_prev = gr.ext_prev, gr.ext
         a, b, batch, rows, ext, D = gr.a, gr.b, gr.batch, gr.rows, gr.ext, self.dim
         mine = agg[a:b]
         base = ext[:, :D]
         np.subtract(G, held_prev[a:b, :D], out=base)  # G − own_prev − A_prev, exactly
         if gr.inner:
             base += mine[:, :D]
-        if not self.weighted and gr.obj is not None and (base == gr.obj_base).all():
+        moved = (base != gr.ext_prev[:, :D]).any(axis=1).nonzero()[0]  # the agents whose base changed
+        if moved.size:
+            gr.cache_vals[moved] = np.nan
+        if not self.weighted and gr.obj is not None and not moved.size:
             # unweighted, a plan's objective is a function of base + plan alone: every base as
             # last time (a converged tree), every objective as last time, recomputations included
             obj = gr.obj
         else:
             obj = self._plan_objective(gr, base, ext, held_prev, mine, prev_agg, gd, gq, prev_sel, n)
             if not self.weighted:
-                gr.obj_base[:] = base
                 gr.obj = obj
         chosen = reservoir_argmin_rows(obj, self.bank, gr.pos)
         sel[a:b] = chosen
@@ -504,7 +520,8 @@ class SparseRun:
             obj = dots + gr.half_plan_sq
         else:
             b2 = np.einsum("ij,ij->i", base, base)
-            bg = np.einsum("ij,j->i", base, self.goal)  # (numpy's matrix-vector product is slower here)
+            # Σg·base; var has no goal (and ignores Σg·x): one pass over the bases saved
+            bg = None if self.model.goal is None else np.einsum("ij,j->i", base, self.goal)  # (faster than @ here)
             if self.sq_form:
                 dots += gr.half_plan_sq
                 dots *= 2.0
@@ -513,7 +530,7 @@ class SparseRun:
             else:
                 b1 = np.add.reduce(base, axis=1)
                 s1, s2 = b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2
-                obj = self.model.from_moments(s1, s2, bg[:, None] + batch.sw)
+                obj = self.model.from_moments(s1, s2, batch.sw if bg is None else bg[:, None] + batch.sw)
             g = obj
             local = None
             if self.weighted:

@@ -113,9 +113,12 @@ def reservoir_argmin_rows(values: np.ndarray, bank: JavaRandomBank, rows: np.nda
     (padding, +inf, goes at the end) — true of every objective the kernels produce. Written with
     array methods rather than numpy's Python-level helpers: this runs a few hundred times a run.
     """
-    if values.size <= _SCAN_CUTOFF:
-        return _rows_scan(values, bank, rows)
     runmin = np.minimum.accumulate(values, axis=1)
+    # the scan acts only where a candidate is at or below the running minimum (it sets a new
+    # minimum or ties with it); everything else it passes over, drawing nothing
+    hit_rows, hit_cols = (values == runmin).nonzero()
+    if hit_rows.size <= _SCAN_CUTOFF:
+        return _hits_scan(hit_rows, hit_cols, values[hit_rows, hit_cols], values.shape[0], bank, rows)
     best = runmin[:, -1:]
     out = (values == best).argmax(axis=1)  # the first minimum
     events = values[:, 1:] == runmin[:, :-1]
@@ -148,28 +151,40 @@ def reservoir_argmin_rows(values: np.ndarray, bank: JavaRandomBank, rows: np.nda
 # the ufunc reductions themselves: ndarray.sum/.any go through a Python-level wrapper first
 _count = np.add.reduce
 _any = np.logical_or.reduce
-_SCAN_CUTOFF = 600  # below this many candidates in all, a plain scan beats ~40 array operations
+_SCAN_CUTOFF = 256  # up to this many setters and ties in all, a plain scan of them beats ~40 array operations
 
 
-def _rows_scan(values: np.ndarray, bank: JavaRandomBank, rows: np.ndarray) -> np.ndarray:
-    """The reference's scan itself, row by row, drawing straight from the bank's LCG states."""
-    out = np.empty(values.shape[0], dtype=np.int64)
+def _hits_scan(hit_rows: np.ndarray, hit_cols: np.ndarray, hit_vals: np.ndarray, count: int, bank: JavaRandomBank,
+               rows: np.ndarray) -> np.ndarray:
+    """The reference's scan itself, over each row's setters and ties (in row order, then column
+    order: what `nonzero` gives), drawing straight from the bank's LCG states. Every row has
+    one, its first candidate (finite, so at its running minimum)."""
+    out = np.empty(count, dtype=np.int64)
+    if count == 0:
+        return out
     state = bank.state
-    for r, (row, agent) in enumerate(zip(values.tolist(), rows.tolist())):
-        best, pick, n_opt, s = float("inf"), -1, 0, None
-        for i, c in enumerate(row):
-            if c < best:
-                best, pick, n_opt = c, i, 1
-            elif c == best and c != float("inf"):
-                n_opt += 1
-                if s is None:
-                    s = int(state[agent])
-                s, u = next_double_from(s)
-                if u <= 1.0 / n_opt:
-                    pick = i
-        if s is not None:
-            state[agent] = s
-        out[r] = pick
+    agents = rows.tolist()
+    inf = float("inf")
+    row, best, pick, n_opt, s = -1, inf, -1, 0, None
+    for r, i, c in zip(hit_rows.tolist(), hit_cols.tolist(), hit_vals.tolist()):
+        if r != row:
+            if row >= 0:
+                out[row] = pick
+                if s is not None:
+                    state[agents[row]] = s
+            row, best, pick, n_opt, s = r, inf, -1, 0, None
+        if c < best:
+            best, pick, n_opt = c, i, 1
+        elif c == best and c != inf:
+            n_opt += 1
+            if s is None:
+                s = int(state[agents[r]])
+            s, u = next_double_from(s)
+            if u <= 1.0 / n_opt:
+                pick = i
+    out[row] = pick
+    if s is not None:
+        state[agents[row]] = s
     return out
 
 

@@ -64,11 +64,16 @@ def vector_sizes(rows: np.ndarray) -> np.ndarray:
     np.subtract(c[1:], c[:-1], out=gaps[1:])
     gaps[starts] = c[starts]  # a vector's first gap is its first index
     max_gap = np.maximum.reduceat(gaps, starts)
-    gw = 1 + (max_gap >= 1 << 8) + 2 * (max_gap >= 1 << 16)
     vals = rows.ravel()[flat]
     integral = np.logical_and.reduceat((np.abs(vals) < _MAX_INTEGRAL) & (vals == np.round(vals)), starts)
     with np.errstate(invalid="ignore"):  # non-finite values only make a row non-integral
         lo, hi = np.minimum.reduceat(vals, starts), np.maximum.reduceat(vals, starts)
+    if some.size <= _SCALAR_ROWS:  # a few rows: the formulas below on Python numbers, row by row
+        for row, args in zip(some.tolist(), zip(k.tolist(), max_gap.tolist(), lo.tolist(), hi.tolist(),
+                                                 integral.tolist())):
+            out[row] = _size_from_counts(head, dim, *args)
+        return out
+    gw = 1 + (max_gap >= 1 << 8) + 2 * (max_gap >= 1 << 16)
     ones = (lo == 1.0) & (hi == 1.0)
     # integer kinds: the narrowest signed width that holds every value (v fits w bytes when
     # max(−v − 1, v) < 2^(8w − 1)), dense unless sparse is smaller
@@ -83,6 +88,30 @@ def vector_sizes(rows: np.ndarray) -> np.ndarray:
     f64_size = np.where(k * (gw + 8) < 8 * dim, sparse_f64, dense_f64)
     out[some] = np.where(integral, int_size_, f64_size)
     return out
+
+
+# up to this many non-zero rows, `vector_sizes` finishes in plain Python: an iteration of a settled
+# tree changes a few responses, and the array formulas are several dozen numpy calls whatever the count
+_SCALAR_ROWS = 12
+
+
+def _size_from_counts(head: int, dim: int, k: int, max_gap: int, lo: float, hi: float, integral: bool) -> int:
+    """`vector_sizes`'s formulas for one row with k > 0 non-zeros (the same, term for term)."""
+    gw = 1 + (max_gap >= 1 << 8) + 2 * (max_gap >= 1 << 16)
+    if integral:
+        m = max(-lo - 1.0, hi)
+        width = 1 + (m >= 2.0**7) + 2 * (m >= 2.0**15) + 4 * (m >= 2.0**31)
+        value_bytes = 0 if lo == 1.0 and hi == 1.0 else width * k
+        if width * dim <= k * gw + value_bytes:
+            return head + 1 + _bin_size(width * dim)
+        return head + int_size(k) + 2 + _bin_size(gw * k) + _bin_size(value_bytes)
+    if k * (gw + 8) < 8 * dim:
+        return head + int_size(k) + 1 + _bin_size(gw * k) + _bin_size(8 * k)
+    return head + _bin_size(8 * dim)
+
+
+def _bin_size(n: int) -> int:
+    return n + 2 + (n >= 1 << 8) + 2 * (n >= 1 << 16)
 
 
 def up_size(run: int, epoch: int, iteration: int, sender: int, subtree_size: int, vector_size: int) -> int:
