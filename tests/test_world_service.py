@@ -32,8 +32,9 @@ from dorl_runtime.world.service import WorldService, check_start_fits, resume_co
 
 from cli_helpers import dorl
 
-# a real router and service on a 1 s lease: kept off the cores of the other swarm tests
-pytestmark = [pytest.mark.timeout(90), pytest.mark.xdist_group("swarm")]
+# a real router and service on a 1 s lease: on the swarm lane (tests/conftest.py), off the cores of
+# the other swarm tests; the tests in memory and the refusals before joining are not
+pytestmark = pytest.mark.timeout(90)
 
 SWARM = "wtest"
 KEYS = Keys(SWARM)
@@ -122,6 +123,7 @@ def service() -> tuple[WorldService, MemoryDriver]:
     return s, d
 
 
+@pytest.mark.starts_no_swarm
 def test_an_episode_in_memory_reports_every_period_and_the_ground_truth():
     s, d = service()
     s.on_ctl(ctl(WorldCommand("episode", 1, 5)))
@@ -143,6 +145,7 @@ def test_an_episode_in_memory_reports_every_period_and_the_ground_truth():
     assert d.timers == {}  # every period closed before its timeout
 
 
+@pytest.mark.starts_no_swarm
 def test_the_period_timeout_closes_a_period_without_the_silent_drone():
     s, d = service()
     s.on_ctl(ctl(WorldCommand("episode", 1, 5)))
@@ -160,6 +163,7 @@ def test_the_period_timeout_closes_a_period_without_the_silent_drone():
     assert len(d.reports("period")) == 1
 
 
+@pytest.mark.starts_no_swarm
 def test_bad_commands_and_garbage_queries_are_counted_and_answered():
     s, d = service()
     s.on_ctl(ctl(WorldCommand("episode", 1, 5), sender="7"))  # a drone may not start episodes
@@ -181,6 +185,7 @@ def test_bad_commands_and_garbage_queries_are_counted_and_answered():
     assert s.stop_requested
 
 
+@pytest.mark.starts_no_swarm
 def test_a_map_whose_episode_start_no_drone_could_open_is_refused_at_start():
     big = ScenarioConfig(grid={"rows": 40, "cols": 40}, drones=2, periods=2)
     values = np.random.default_rng(0).poisson(3.0, size=(20, 1600, 30))
@@ -193,6 +198,7 @@ def alive_key(drone: int, incarnation: int = 1) -> str:
     return KEYS.alive(str(drone), incarnation)
 
 
+@pytest.mark.starts_no_swarm
 def test_a_drone_whose_token_goes_is_not_waited_for_and_a_new_token_waits_for_the_next_episode():
     s, d = service()
     for u in range(CFG.drones):
@@ -234,6 +240,7 @@ def without_drone(pilot: Pilot, gone: int):
     )
 
 
+@pytest.mark.starts_no_swarm
 def test_a_world_restarted_on_its_state_file_resumes_the_episode(tmp_path):
     # GIVEN a world with a state file that dies after period 0 and drone 0's flight of period 1
     path = tmp_path / "state.json"
@@ -391,6 +398,7 @@ def test_dorl_world_exits_cleanly_on_sigterm(world):
 # --- the command line -------------------------------------------------------------------------------
 
 
+@pytest.mark.starts_no_swarm
 @pytest.mark.parametrize(("args", "says"), [
     (["--set", "drones=0"], "drones"),
     (["--period-timeout", "0"], "period_timeout_s=0.0"),
@@ -456,6 +464,7 @@ def wait_for_token(client: Client, key: str, timeout: float = 30) -> None:
         assert time.monotonic() < deadline, f"no {key} within {timeout} s"
 
 
+@pytest.mark.starts_no_swarm
 def test_a_state_file_that_cannot_be_resumed_is_refused_before_joining(tmp_path):
     state = tmp_path / "state.json"
     state.write_text("{half a file")
