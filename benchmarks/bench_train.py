@@ -1,31 +1,51 @@
 """DO-RL training throughput on the basic scenario (16 drones, 8 periods, dense testbed, EPOS),
 and where the time goes.
 
-Target (issue 5): 5 000 episodes in ≤ 10 minutes on the 2-core machine. Two measurements:
+Target (issue 11): 5 000 episodes in ≤ 8 minutes on the 2-core machine (issue 5's was 10). Two
+measurements:
   1. breakdown: a short run with the worlds in the training process, so every second is
      attributed — plan generation/execution, EPOS selection, observations, policy forward,
      PPO update, evaluation, checkpoints;
   2. throughput: the default configuration (2 worker processes) over --episodes episodes,
      extrapolated to 5 000 (or measured, with --episodes 5000).
-The machine's load average is printed too: on a shared machine the numbers scale with it.
+The machine's load average is printed too: on a shared machine the numbers scale with it, and
+so is the CPU the rest of the machine used meanwhile (all busy CPU from /proc/stat less ours).
 
     python benchmarks/bench_train.py [--episodes 200] [--breakdown-episodes 48] [--selector auto]
+    python benchmarks/bench_train.py --compare /tmp/old-checkout --pairs 3 --episodes 300
+
+--compare alternates the throughput run of another checkout (e.g. `git worktree add /tmp/old
+HEAD`) with this one's, in fresh processes, `--pairs` times, and prints each run's figures and
+the ratio of each pair: the way to measure a change on a machine whose load moves.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
+import subprocess
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.coordinator.learner_config import LearnerConfig
 from dorl_runtime.env.traffic.testbed import load_testbed
 from dorl_runtime.methods import do_rl
 
-TARGET_EPISODES, TARGET_S = 5000, 600.0
+TARGET_EPISODES, TARGET_S = 5000, 480.0
+
+
+def machine_busy_s() -> float:
+    """CPU seconds the whole machine has been busy (user, nice, system, irq, softirq, steal)."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
+    except OSError:
+        return float("nan")
+    return sum(int(fields[i]) for i in (0, 1, 2, 5, 6, 7)) / os.sysconf("SC_CLK_TCK")
 
 
 def children_cpu() -> float:
@@ -59,7 +79,14 @@ def main() -> None:
     ap.add_argument("--selector", default="auto")
     ap.add_argument("--torch-threads", type=int, default=None, help="learner.torch_threads of the throughput run (default: the learner's).")
     ap.add_argument("--skip-breakdown", action="store_true")
+    ap.add_argument("--compare", metavar="CHECKOUT", help="Alternate the throughput run of this other "
+                    "source checkout with this one's (implies --skip-breakdown).")
+    ap.add_argument("--pairs", type=int, default=3, help="Alternated pairs of runs with --compare.")
+    ap.add_argument("--json", action="store_true", help="Print the throughput run's figures as one JSON line.")
     args = ap.parse_args()
+    if args.compare:
+        compare(args)
+        return
 
     cfg = ScenarioConfig(drones=16, periods=8)
     values = load_testbed("dense").values
@@ -103,12 +130,25 @@ def throughput(cfg, values, args) -> None:
     lc = LearnerConfig(episodes=n, workers=args.workers)
     if args.torch_threads:
         lc = lc.model_copy(update={"torch_threads": args.torch_threads})
+    load0, busy0 = os.getloadavg()[0], machine_busy_s()
+    c0, k0 = time.process_time(), children_cpu()
     wall, t, env_t = run(cfg, lc, values, args.selector)
+    ours = time.process_time() - c0 + children_cpu() - k0  # workers' start-up included
+    others = machine_busy_s() - busy0 - ours
     eps = n / wall
     est = TARGET_EPISODES / eps
+    if args.json:
+        print(json.dumps({"episodes": n, "wall_s": wall, "episodes_per_s": eps, "est_5000_s": est,
+                          "trainer_cpu_s": env_t["main_cpu"], "workers_cpu_s": env_t["workers_cpu"],
+                          "rollout_s": t.get("rollout_s", 0.0), "update_s": t.get("update_s", 0.0),
+                          "eval_s": t.get("eval_s", 0.0), "others_cpu_s": others,
+                          "load_before": load0, "load_after": os.getloadavg()[0]}))
+        return
     print(f"\nthroughput, {n} episodes, {args.workers} workers, evaluation every {lc.eval_interval}: "
           f"{wall:.1f} s, {eps:.2f} episodes/s")
-    print(f"  rollout {t.get('rollout_s', 0):.1f} s (waiting on workers {env_t.get('workers_wall', 0):.1f} s), "
+    # workers_wall: from handing the episodes out to gathering them (the critic's steps run
+    # meanwhile), or with a round trip per period the time spent in them
+    print(f"  rollout {t.get('rollout_s', 0):.1f} s (workers' wall {env_t.get('workers_wall', 0):.1f} s), "
           f"update {t.get('update_s', 0):.1f} s, evaluation {t.get('eval_s', 0):.1f} s")
     verdict = "meets" if est <= TARGET_S else "misses"
     print(f"  → {TARGET_EPISODES} episodes ≈ {est:.0f} s ({est / 60:.1f} min): {verdict} the {TARGET_S / 60:.0f}-minute target")
@@ -118,6 +158,42 @@ def throughput(cfg, values, args) -> None:
     idle = max((main_cpu + work_cpu) / 2, main_cpu)
     print(f"  CPU: trainer {main_cpu:.1f} s, workers {work_cpu:.1f} s → on an idle 2-core machine ≥ "
           f"{idle:.0f} s for {n} episodes, ≥ {idle * TARGET_EPISODES / n / 60:.1f} min for {TARGET_EPISODES}")
+    print(f"  the rest of the machine used {others:.1f} s of CPU meanwhile")
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+
+
+def compare(args) -> None:
+    """Alternate the other checkout's throughput run and this one's, `--pairs` times."""
+    here = Path(__file__).resolve().parents[1]
+    other = Path(args.compare).resolve()
+    if not (other / "dorl_runtime" / "__init__.py").is_file():
+        raise SystemExit(f"{other}: no dorl_runtime package there (a checkout of this repository?)")
+    versions = {"before": other, "after": here}
+    print(f"before: {other}\nafter:  {here}\n{args.pairs} pairs of {args.episodes} episodes, "
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(f"{'pair':>4} {'code':7} {'load':>5} {'wall s':>7} {'ep/s':>6} {'5000 ≈ min':>10} "
+          f"{'trainer CPU':>11} {'workers CPU':>11} {'others CPU':>10}")
+    ratios = []
+    for pair in range(1, args.pairs + 1):
+        got = {}
+        for name, root in versions.items():
+            # this very script, importing dorl_runtime from `root` (PYTHONPATH comes before the
+            # installed package; spawned workers inherit the path), so both measure alike
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--skip-breakdown",
+                   "--episodes", str(args.episodes), "--workers", str(args.workers), "--selector", args.selector]
+            if args.torch_threads:
+                cmd += ["--torch-threads", str(args.torch_threads)]
+            env = {**os.environ, "PYTHONPATH": str(root)}
+            out = subprocess.run(cmd + ["--json"], cwd=root, env=env, capture_output=True, text=True)
+            line = next((l for l in reversed(out.stdout.splitlines()) if l.startswith("{")), None)
+            if out.returncode or line is None:
+                raise SystemExit(f"{name} run failed ({root}):\n{out.stderr[-2000:]}")
+            r = got[name] = json.loads(line)
+            print(f"{pair:>4} {name:7} {r['load_before']:5.2f} {r['wall_s']:7.1f} {r['episodes_per_s']:6.2f} "
+                  f"{r['est_5000_s'] / 60:10.1f} {r['trainer_cpu_s']:11.1f} {r['workers_cpu_s']:11.1f} "
+                  f"{r['others_cpu_s']:10.1f}", flush=True)
+        ratios.append(got["after"]["episodes_per_s"] / got["before"]["episodes_per_s"])
+    print("throughput after / before per pair: " + ", ".join(f"{x:.2f}" for x in ratios))
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -132,15 +132,18 @@ class PPOLearner:
     def update(self, ro: Rollout, rng: np.random.Generator,
                overlap: Callable[[], None] | None = None) -> dict[str, float]:
         """One PPO update. `overlap`, if given, runs in this thread once the actor is updated: with
-        the bptt kernel while the critic's steps still run in theirs, otherwise after them."""
+        the bptt kernel while the critic's steps still run in theirs, with the torch kernel before
+        the critic's steps (the caller may hand the next rollout to its workers there)."""
         if self.kernel == "bptt":
             return self._update_bptt(ro, rng, overlap)
-        stats = self._update_torch(ro, rng)
-        if overlap is not None:
-            overlap()
-        return stats
+        return self._update_torch(ro, rng, overlap)
 
-    def _update_torch(self, ro: Rollout, rng: np.random.Generator) -> dict[str, float]:
+    def _update_torch(self, ro: Rollout, rng: np.random.Generator,
+                      overlap: Callable[[], None] | None = None) -> dict[str, float]:
+        """Every epoch's actor steps, then `overlap`, then every epoch's critic steps, over the
+        same minibatches. Given the advantages the two networks share nothing (own losses, own
+        optimisers; only the critic reads the value normaliser), so each gets the very
+        arithmetic, in the very order, of the minibatch-by-minibatch interleaving it replaces."""
         cfg = self.cfg
         T, E, U = ro.rewards.shape
         adv, returns = self.advantages(ro)
@@ -155,8 +158,7 @@ class PPOLearner:
         t_logp = torch.from_numpy(ro.logp)
         t_val = torch.from_numpy(ro.values)
         t_adv = torch.from_numpy(adv.astype(np.float32))
-        acc: dict[str, float] = {}
-        n = 0
+        batches = []
         for _epoch in range(cfg.epochs):
             order = rng.permutation(len(chunks))
             for mb in np.array_split(order, n_mb):
@@ -168,48 +170,63 @@ class PPOLearner:
                 mask_np = np.broadcast_to(valid[..., None], (L, len(mb), U)).astype(np.float32)
                 if ro.mask is not None:
                     mask_np = mask_np * ro.mask[times, envs]
-                mask = torch.from_numpy(mask_np)
                 rows = (e[:, None] * U + np.arange(U)[None, :]).ravel()  # agent rows of the chunks' envs
                 starts_of_rows = s[:, None].repeat(U, 1).ravel()
-                actor_h0 = torch.from_numpy(ro.actor_h[starts_of_rows, :, rows].transpose(1, 0, 2).copy())
-                critic_h0 = torch.from_numpy(ro.critic_h[starts_of_rows, :, rows].transpose(1, 0, 2).copy())
                 t_times, t_envs = torch.from_numpy(times), torch.from_numpy(np.ascontiguousarray(envs))
-                obs = t_obs[t_times, t_envs]
-                ret = returns[times, envs]
-                # MAPPO updates ValueNorm per minibatch (real steps only)
-                real = valid if ro.mask is None or np.all(mask_np[valid] > 0) else mask_np > 0
-                self.norm = self.norm.update(ret[real])
-                target = torch.from_numpy(np.asarray(self.norm.normalize(ret), dtype=np.float32))
+                batches.append({
+                    "times": times, "envs": envs, "valid": valid, "mask_np": mask_np,
+                    "mask": torch.from_numpy(mask_np), "rows": rows, "starts_of_rows": starts_of_rows,
+                    "steps": (t_times, t_envs), "obs": t_obs[t_times, t_envs],
+                })
 
-                logits, _ = self.actor(obs, actor_h0)
-                logp_all = torch.log_softmax(logits, dim=-1)
-                logp = logp_all.gather(-1, t_act[t_times, t_envs][..., None])[..., 0]
-                policy_loss, pstats = clipped_surrogate_loss(logp, t_logp[t_times, t_envs], t_adv[t_times, t_envs],
-                                                             cfg.clip, mask)
-                entropy = categorical_entropy(logits, mask)
-                self.actor_opt.zero_grad()
-                (policy_loss - cfg.entropy_coef * entropy).backward()
-                actor_grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
-                self.actor_opt.step()
+        actor_stats: list[tuple] = []
+        for b in batches:
+            steps = b["steps"]
+            actor_h0 = torch.from_numpy(ro.actor_h[b["starts_of_rows"], :, b["rows"]].transpose(1, 0, 2).copy())
+            logits, _ = self.actor(b["obs"], actor_h0)
+            logp_all = torch.log_softmax(logits, dim=-1)
+            logp = logp_all.gather(-1, t_act[steps][..., None])[..., 0]
+            policy_loss, pstats = clipped_surrogate_loss(logp, t_logp[steps], t_adv[steps], cfg.clip, b["mask"])
+            entropy = categorical_entropy(logits, b["mask"])
+            self.actor_opt.zero_grad()
+            (policy_loss - cfg.entropy_coef * entropy).backward()
+            actor_grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+            self.actor_opt.step()
+            actor_stats.append((policy_loss.item(), entropy.item(), float(actor_grad_norm), pstats))
 
-                values, _ = self.critic(obs, critic_h0)
-                critic_loss = value_loss(values, t_val[t_times, t_envs], target, cfg.clip, cfg.huber_delta,
-                                         cfg.value_clip, mask)
-                self.critic_opt.zero_grad()
-                (cfg.value_coef * critic_loss).backward()
-                critic_grad_norm = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
-                self.critic_opt.step()
+        if overlap is not None:
+            overlap()
 
-                for k, v in (
-                    ("policy_loss", policy_loss.item()),
-                    ("value_loss", critic_loss.item()),
-                    ("entropy", entropy.item()),
-                    ("actor_grad_norm", float(actor_grad_norm)),
-                    ("critic_grad_norm", float(critic_grad_norm)),
-                    *pstats.items(),
-                ):
-                    acc[k] = acc.get(k, 0.0) + v
-                n += 1
+        critic_stats: list[tuple] = []
+        for b in batches:
+            steps, mask_np, valid = b["steps"], b["mask_np"], b["valid"]
+            critic_h0 = torch.from_numpy(ro.critic_h[b["starts_of_rows"], :, b["rows"]].transpose(1, 0, 2).copy())
+            ret = returns[b["times"], b["envs"]]
+            # MAPPO updates ValueNorm per minibatch (real steps only)
+            real = valid if ro.mask is None or np.all(mask_np[valid] > 0) else mask_np > 0
+            self.norm = self.norm.update(ret[real])
+            target = torch.from_numpy(np.asarray(self.norm.normalize(ret), dtype=np.float32))
+            values, _ = self.critic(b["obs"], critic_h0)
+            critic_loss = value_loss(values, t_val[steps], target, cfg.clip, cfg.huber_delta,
+                                     cfg.value_clip, b["mask"])
+            self.critic_opt.zero_grad()
+            (cfg.value_coef * critic_loss).backward()
+            critic_grad_norm = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+            self.critic_opt.step()
+            critic_stats.append((critic_loss.item(), float(critic_grad_norm)))
+
+        acc: dict[str, float] = {}
+        for (policy_loss_v, entropy_v, agn, pstats), (critic_loss_v, cgn) in zip(actor_stats, critic_stats):
+            for k, v in (
+                ("policy_loss", policy_loss_v),
+                ("value_loss", critic_loss_v),
+                ("entropy", entropy_v),
+                ("actor_grad_norm", agn),
+                ("critic_grad_norm", cgn),
+                *pstats.items(),
+            ):
+                acc[k] = acc.get(k, 0.0) + v
+        n = len(batches)
         out = {k: v / n for k, v in acc.items()}
         out["minibatches"] = float(n_mb)
         mean, std = self.norm.stats() if isinstance(self.norm, RunningNorm) else (0.0, 1.0)

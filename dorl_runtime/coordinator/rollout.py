@@ -10,6 +10,11 @@ it: hidden states and log π_old of those actions — or, with `torch_actor=Fals
 MAPPO), the numpy policy that acted records them itself (its float64 states and probabilities,
 rounded to float32: the torch actor's up to float rounding), which saves a second forward pass
 per step.
+
+An env whose worker processes fly whole episodes (`WorldVecEnv.runs_episodes`) gets the exported
+actor instead of one call per step (`start_collect`, then `finish_collect`): its workers run the
+same loop on their own worlds' rows, the torch networks then step over the records. The same
+rollout, bit for bit, without a round trip per step, and the caller is free while they fly.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import numpy as np
 import torch
 
 from dorl_runtime.policy.numpy_policy import NumpyPolicy
+from dorl_runtime.coordinator.evaluators import ShippedPolicy
 from dorl_runtime.coordinator.policy import export_policy
 from dorl_runtime.env.streams import action_uniforms
 from dorl_runtime.env.vecenv import VecMultiAgentEnv
@@ -89,6 +95,9 @@ def collect(
     policy that acted instead of a torch actor step (module docstring)."""
     if not torch_actor and critic is not None:
         raise ValueError("torch_actor=False records no critic values: pass critic=None (fill them in later)")
+    pending = start_collect(env, actor, seeds, sample, torch_actor)
+    if pending is not None:
+        return finish_collect(pending, actor, critic, timings)
     t_policy = 0.0
     t_env = 0.0
     t0 = time.perf_counter()
@@ -125,15 +134,81 @@ def collect(
             if "episode" in info:
                 episodes[e] = info
         obs = res.obs
-        if res.dones.any():
-            if not res.dones.all() or t != env.horizon - 1:
-                raise RuntimeError(
-                    f"episodes must all last horizon={env.horizon} steps; some ended at step {t + 1}"
-                )
+        _check_horizon(env, res.dones, t)
     if timings is not None:
         timings["policy"] = timings.get("policy", 0.0) + t_policy
         timings["env"] = timings.get("env", 0.0) + t_env
     return assemble(rec, episodes, ha.shape)
+
+
+def _check_horizon(env: VecMultiAgentEnv, dones: np.ndarray, t: int) -> None:
+    if dones.any():
+        if not dones.all() or t != env.horizon - 1:
+            raise RuntimeError(
+                f"episodes must all last horizon={env.horizon} steps; some ended at step {t + 1}"
+            )
+
+
+@dataclass
+class PendingRollout:
+    """A rollout whose episodes the env's workers are flying (`start_collect`)."""
+
+    env: Any
+    seeds: list[int]
+    torch_actor: bool
+    started_s: float  # seconds `start_collect` took
+
+
+def start_collect(env: VecMultiAgentEnv, actor: torch.nn.Module, seeds: Sequence[int], sample: bool,
+                  torch_actor: bool = True) -> PendingRollout | None:
+    """Hand the episodes of a rollout to an env that flies whole episodes in its workers
+    (`WorldVecEnv.start_episodes`) and return at once; None for any other env (`collect` steps
+    it). The workers fly the numpy export of `actor` as `collect`'s loop would, each on its own
+    worlds' rows (the policy is row-independent), so `finish_collect` returns the very rollout of
+    that loop, bit for bit; meanwhile the caller may work (the trainer runs the critic's update)."""
+    if not getattr(env, "runs_episodes", False):
+        return None
+    t0 = time.perf_counter()
+    env.start_episodes(ShippedPolicy(export_policy(actor)), list(seeds), sample, record_policy=not torch_actor)
+    return PendingRollout(env, [int(s) for s in seeds], torch_actor, time.perf_counter() - t0)
+
+
+@torch.no_grad()
+def finish_collect(pending: PendingRollout, actor: torch.nn.Module, critic: torch.nn.Module | None,
+                   timings: dict[str, float] | None = None) -> Rollout:
+    """The rollout `start_collect` started: the env's episode records, then the torch networks
+    stepped over them as `collect`'s loop steps them (`network_step`, the same batches), for log
+    π_old, the hidden states and the critic's values. `actor` must be the one that acted."""
+    if not pending.torch_actor and critic is not None:
+        raise ValueError("torch_actor=False records no critic values: pass critic=None (fill them in later)")
+    t0 = time.perf_counter()
+    got = pending.env.finish_episodes()
+    t1 = time.perf_counter()
+    T, E, U = got.actions.shape
+    rec: dict[str, list] = {"obs": list(got.obs), "actions": list(got.actions), "rewards": list(got.rewards),
+                            "dones": list(got.dones), "logp": [], "values": [], "ah": [], "ch": [], "valid": []}
+    episodes: list[dict[str, Any]] = [{} for _ in range(E)]
+    for t in range(T):
+        for e, info in enumerate(got.infos[t]):
+            if "episode" in info:
+                episodes[e] = info
+        _check_horizon(pending.env, got.dones[t], t)
+    if pending.torch_actor:
+        ha = actor.initial_state(E * U)
+        hc = critic.initial_state(E * U) if critic is not None else None
+        for t in range(T):
+            ha, hc = network_step(actor, critic, got.obs[t], got.actions[t], ha, hc, rec)
+        shape = tuple(ha.shape)
+    else:
+        assert got.states is not None and got.taken is not None
+        rec["ah"] = list(got.states)
+        rec["logp"] = [np.log(got.taken[t]).astype(np.float32) for t in range(T)]
+        shape = tuple(got.states.shape[1:])
+    if timings is not None:
+        # the trainer's own seconds: handing out, waiting, and the torch steps over the records
+        timings["policy"] = timings.get("policy", 0.0) + time.perf_counter() - t1
+        timings["env"] = timings.get("env", 0.0) + t1 - t0 + pending.started_s
+    return assemble(rec, episodes, shape)
 
 
 def network_step(actor: torch.nn.Module, critic: torch.nn.Module | None, obs: np.ndarray, actions: np.ndarray,

@@ -36,7 +36,7 @@ from dorl_runtime.coordinator.learner import PPOLearner
 from dorl_runtime.coordinator.learner_config import CHECKPOINT_FILE, LearnerConfig
 from dorl_runtime.policy.numpy_policy import NumpyPolicy
 from dorl_runtime.coordinator.policy import export_policy
-from dorl_runtime.coordinator.rollout import Rollout, collect
+from dorl_runtime.coordinator.rollout import PendingRollout, Rollout, collect, finish_collect, start_collect
 from dorl_runtime.env.metrics import METRIC_NAMES
 from dorl_runtime.env.vecenv import VecMultiAgentEnv, episode_seed
 from dorl_runtime.logs import get_logger
@@ -282,29 +282,50 @@ class Trainer:
         """Stop after the current update, with a checkpoint (the first Ctrl-C of `dorl train`)."""
         self._stop = True
 
+    def _seeds(self, episode: int) -> list[int]:
+        cfg = self.cfg
+        n = min(cfg.envs, self.env.num_envs, cfg.episodes - episode)
+        return [episode_seed(cfg.seed, episode + i) for i in range(n)]
+
     def _rollout(self, episode: int, update: int) -> tuple[Any, float]:
         """The rollout of update number `update` (its episodes start at `episode`) and its wall
         seconds. With the bptt kernel the critic's values are added later (`fill_values`)."""
-        cfg = self.cfg
-        n = min(cfg.envs, self.env.num_envs, cfg.episodes - episode)
-        seeds = [episode_seed(cfg.seed, episode + i) for i in range(n)]
         t0 = time.perf_counter()
         critic = None if self.learner.critic_after_rollout() else self.learner.critic
         # the bptt kernel takes the actor's states and log π_old from the numpy policy that acted
-        ro = collect(self.env, self.learner.actor, critic, seeds, sample=True, timings=self.timings,
+        ro = collect(self.env, self.learner.actor, critic, self._seeds(episode), sample=True, timings=self.timings,
                      torch_actor=critic is not None)
         return ro, time.perf_counter() - t0
+
+    def _start_rollout(self, episode: int) -> PendingRollout | None:
+        """The rollout starting at `episode` handed to the env's workers (None: the env cannot
+        fly episodes by itself); `_finish_rollout` completes it."""
+        return start_collect(self.env, self.learner.actor, self._seeds(episode), sample=True,
+                             torch_actor=not self.learner.critic_after_rollout())
+
+    def _finish_rollout(self, pending: PendingRollout) -> tuple[Any, float]:
+        t0 = time.perf_counter()
+        critic = None if self.learner.critic_after_rollout() else self.learner.critic
+        ro = finish_collect(pending, self.learner.actor, critic, timings=self.timings)
+        return ro, time.perf_counter() - t0 + pending.started_s
 
     def iterate(self) -> dict[str, Any]:
         """One rollout + one update; returns the logged row.
 
-        With the bptt kernel the next update's rollout needs only this update's actor, so it is
-        collected while the critic's minibatch steps still run in their thread (`overlap`) and
-        kept for the next call. It is a pure function of the actor, the episode seeds and
-        (seed, update index), so this changes no result; a stop or a resume collects it again."""
+        The next update's rollout needs only this update's actor, so it starts once the actor's
+        minibatch steps are done (`overlap`) and is kept for the next call: with workers that fly
+        whole episodes (`WorldVecEnv.runs_episodes`) it is handed to them there and the critic's
+        steps run while they fly it (its torch steps, the critic's values included, follow in the
+        next call, with the updated critic); with the bptt kernel and worlds stepped here it is
+        collected while the critic's steps run in their thread. It is a pure function of the
+        actor, the episode seeds and (seed, update index), so this changes no result; a stop or a
+        resume collects it again."""
         here = (self.episode, self.update_index)
         if self._prefetched is not None and self._prefetched[0] == here:
-            _, ro, rollout_s = self._prefetched
+            _, item, rollout_s = self._prefetched
+            ro = item
+            if isinstance(item, PendingRollout):
+                ro, rollout_s = self._finish_rollout(item)
         else:
             ro, rollout_s = self._rollout(*here)
         self._prefetched = None
@@ -313,22 +334,27 @@ class Trainer:
     def learn(self, ro: Rollout, rollout_s: float = 0.0, prefetch: bool = False) -> dict[str, Any]:
         """One PPO update on a rollout of ro.n_envs episodes — collected here (`iterate`) or
         rebuilt from a swarm's transitions (`coordinator.replay`); returns the row to log.
-        `prefetch`: collect the next update's rollout while the bptt kernel's critic steps run."""
+        `prefetch`: start the next update's rollout once the actor is updated (`iterate`)."""
         cfg = self.cfg
         n = ro.n_envs
         if n > cfg.episodes - self.episode:
             raise ValueError(f"a rollout of {n} episodes at episode {self.episode} runs past episodes={cfg.episodes}")
         t0 = time.perf_counter()
+        after = (self.episode + n, self.update_index + 1)
         overlap = None
         if self.learner.critic_after_rollout():
             self.learner.fill_values(ro)
             self.timings["critic"] = self.timings.get("critic", 0.0) + time.perf_counter() - t0
-            after = (self.episode + n, self.update_index + 1)
+        if prefetch and (self.learner.critic_after_rollout() or getattr(self.env, "runs_episodes", False)):
 
             def overlap() -> None:
-                if prefetch and after[0] < cfg.episodes and not self._stop:
-                    nxt, seconds = self._rollout(*after)
-                    self._prefetched = (after, nxt, seconds)
+                if after[0] < cfg.episodes and not self._stop:
+                    pending = self._start_rollout(after[0])
+                    if pending is not None:
+                        self._prefetched = (after, pending, pending.started_s)
+                    else:  # the bptt kernel, worlds stepped here: collected beside the critic's thread
+                        nxt, seconds = self._rollout(*after)
+                        self._prefetched = (after, nxt, seconds)
 
         t1 = time.perf_counter()
         rollout_s += t1 - t0

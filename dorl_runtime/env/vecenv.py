@@ -10,6 +10,15 @@ same fixed length (`horizon`). `WorldVecEnv` is that for the period-level DO-RL 
 threads). Each world is reset from its own episode seed, so which process steps it changes
 nothing in the results. A worker builds its worlds' plan selectors itself (selectors need not
 pickle): the caller hands in a `SelectorFactory`, which must.
+
+With workers, `WorldVecEnv` also flies whole episodes itself (`start_episodes` /
+`finish_episodes`): the caller hands in the policy (an `EpisodePolicy`, e.g. the exported numpy
+actor), each worker runs it on its own worlds, drawing each drone's action uniform from the
+drone's stream (`streams.action_uniforms`), and sends back the episodes' records in one message.
+The policy computes every row independently of the batch (`policy.numpy_policy`), so this is
+bit for bit the step-by-step loop of one policy call over all E worlds per step: the trainer no
+longer waits on a round trip per period, the workers no longer wait on each other at every
+period, and the trainer is free to work while they fly.
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.env.episodes import EpisodeResult
 from dorl_runtime.env.grid import N_ACTIONS
 from dorl_runtime.env.selection import PlanSelector, TimedSelector
+from dorl_runtime.env.streams import action_uniforms
 from dorl_runtime.env.timeslot import TimeslotWorld
 from dorl_runtime.env.world import World
 
@@ -76,6 +86,72 @@ class SelectorFactory(Protocol):
     name: str
 
     def __call__(self, cfg: ScenarioConfig) -> PlanSelector: ...
+
+
+class EpisodePolicy(Protocol):
+    """What `WorldVecEnv.start_episodes` flies: a recurrent policy whose rows are computed
+    independently of the batch (so a worker's rows are those of one call over all worlds), as
+    `policy.numpy_policy.NumpyPolicy`. It must pickle (it travels to the worker processes)."""
+
+    agent_ids: int  # 0, or the swarm size whose one-hot ids the policy expects
+
+    def initial_state(self, batch: int) -> np.ndarray: ...
+
+    def act(self, obs: np.ndarray, state: np.ndarray, rng: Any = None, ids: np.ndarray | None = None,
+            uniforms: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+@dataclass
+class EpisodeRecord:
+    """E whole episodes flown by `WorldVecEnv.finish_episodes`, time-major, env e = seeds[e]."""
+
+    obs: np.ndarray  # (T, E, U, D) float32, the observations each step acted on
+    actions: np.ndarray  # (T, E, U) int64
+    rewards: np.ndarray  # (T, E, U) float64
+    dones: np.ndarray  # (T, E) bool
+    infos: list[list[dict[str, Any]]]  # [t][e], as VecStep.infos
+    # with record_policy: the policy's state before each step, rounded to float32
+    # (T, layers, E·U, hidden), and the probability of each action taken (T, E, U) float64
+    states: np.ndarray | None = None
+    taken: np.ndarray | None = None
+
+
+def _fly(worlds: Sequence["_TimedWorld"], policy: EpisodePolicy, seeds: Sequence[int], sample: bool,
+         record_policy: bool) -> dict[str, Any]:
+    """One episode in each world with `policy` — the collection loop of `coordinator.rollout`,
+    for these worlds' rows only; the arrays have these worlds on their env axis."""
+    t0 = time.process_time()
+    n = len(worlds)
+    obs = np.stack([w.reset(s) for w, s in zip(worlds, seeds)]).astype(np.float32)
+    U = obs.shape[1]
+    horizon = worlds[0].world.cfg.periods
+    state = policy.initial_state(n * U)
+    ids = np.tile(np.arange(U), n) if policy.agent_ids else None
+    rec: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "dones", "infos", "states", "taken")}
+    t_act = 0.0
+    for t in range(horizon):
+        a0 = time.process_time()
+        if record_policy:
+            rec["states"].append(state.astype(np.float32))
+        uniforms = action_uniforms(seeds, U, t).reshape(n * U) if sample else None
+        actions, probs, state = policy.act(obs.reshape(n * U, -1), state, ids=ids, uniforms=uniforms)
+        actions = actions.reshape(n, U)
+        if record_policy:
+            rec["taken"].append(np.take_along_axis(probs, actions.reshape(-1, 1), -1).reshape(n, U))
+        t_act += time.process_time() - a0
+        res = [w.step(a) for w, a in zip(worlds, actions)]
+        rec["obs"].append(obs)
+        rec["actions"].append(actions)
+        rec["rewards"].append(np.stack([r[1] for r in res]).astype(np.float64))
+        rec["dones"].append(np.array([r[2] for r in res], dtype=bool))
+        rec["infos"].append([r[3] for r in res])
+        obs = np.stack([r[0] for r in res]).astype(np.float32)
+    out: dict[str, Any] = {k: np.stack(rec[k]) for k in ("obs", "actions", "rewards", "dones")}
+    out["infos"] = rec["infos"]
+    if record_policy:
+        out["states"], out["taken"] = np.stack(rec["states"]), np.stack(rec["taken"])
+    out["act_s"], out["cpu_s"] = t_act, time.process_time() - t0
+    return out
 
 
 def episode_seed(base: int, index: int) -> int:
@@ -149,6 +225,9 @@ def _worker_main(conn, cfg_json: str, values: np.ndarray, selector: SelectorFact
                 conn.send(("ok", [w.reset(seed) for w, seed in zip(worlds, arg)]))
             elif cmd == "step":
                 conn.send(("ok", [w.step(a) for w, a in zip(worlds, arg)]))
+            elif cmd == "episodes":
+                policy, seeds, sample, record_policy = arg
+                conn.send(("ok", _fly(worlds[: len(seeds)], policy, seeds, sample, record_policy)))
             elif cmd == "timings":
                 conn.send(("ok", [w.timings() for w in worlds]))
             elif cmd == "close":
@@ -188,6 +267,11 @@ class WorldVecEnv:
         self._procs: list = []
         self._conns: list = []
         self._rpc_s = 0.0
+        self._act_s = 0.0  # the workers' seconds in the policy (start_episodes)
+        self._flying: tuple[list[int], int, float] | None = None  # (busy workers, E, start time)
+        # whole episodes in the workers, no round trip per period (start_episodes); in process the
+        # step loop of one policy call over all worlds is as fast
+        self.runs_episodes = self.workers > 0
         if self.workers == 0:
             self._slots = [_TimedWorld(cfg, values, selector, random_destinations) for _ in range(n_envs)]
         else:
@@ -231,6 +315,7 @@ class WorldVecEnv:
 
     def _scatter(self, cmd: str, items: Sequence) -> list:
         """Send items[i] to slot i (in its worker); gather the answers in slot order."""
+        self._land()
         if self.workers == 0:
             if cmd == "reset":
                 return [s.reset(x) for s, x in zip(self._slots, items)]
@@ -245,6 +330,76 @@ class WorldVecEnv:
         out = [answers[i % W][i // W] for i in range(len(items))]
         self._rpc_s += time.perf_counter() - t
         return out
+
+    # -- whole episodes in the workers ---------------------------------------------------------
+
+    def start_episodes(self, policy: EpisodePolicy, seeds: Sequence[int], sample: bool = True,
+                       record_policy: bool = False) -> None:
+        """Start one episode per seed (as `reset(seeds)`) flown by `policy` in the workers: each
+        drone samples its action with its own uniform (`streams.action_uniforms`), or takes the
+        most likely one when not `sample`. Returns at once; `finish_episodes` gathers them."""
+        if not self.runs_episodes:
+            raise RuntimeError("start_episodes needs worker processes (workers > 0); step the worlds instead")
+        if not 1 <= len(seeds) <= self.num_envs:
+            raise ValueError(f"start_episodes needs 1..{self.num_envs} seeds, got {len(seeds)}")
+        self._land()
+        t = time.perf_counter()
+        W = self.workers
+        seeds = [int(s) for s in seeds]
+        busy = [w for w in range(W) if seeds[w::W]]
+        for w in busy:
+            self._conns[w].send(("episodes", (policy, seeds[w::W], bool(sample), bool(record_policy))))
+        self._active = len(seeds)
+        self._flying = (busy, len(seeds), t)
+
+    def finish_episodes(self) -> EpisodeRecord:
+        """The episodes started by `start_episodes`, env e the episode of seeds[e]."""
+        if self._flying is None:
+            raise RuntimeError("finish_episodes without start_episodes")
+        busy, E, t = self._flying
+        self._flying = None
+        parts = {w: self._recv(self._conns[w]) for w in busy}
+        self._rpc_s += time.perf_counter() - t
+        W = self.workers
+        first = parts[busy[0]]
+        T = first["obs"].shape[0]
+
+        def merged(key: str, axis: int) -> np.ndarray:
+            # slot e lives in worker e % W at its index e // W
+            shape = list(first[key].shape)
+            shape[axis] = E
+            out = np.empty(shape, dtype=first[key].dtype)
+            for w in busy:
+                index = [slice(None)] * len(shape)
+                index[axis] = slice(w, None, W)
+                out[tuple(index)] = parts[w][key]
+            return out
+
+        states = None
+        if "states" in first:
+            layers, _, H = first["states"].shape[1:]
+            U = first["obs"].shape[2]
+            # (T, layers, n·U, H) per worker → env axis apart, merged, back to rows e·U + u
+            for w in busy:
+                parts[w]["states"] = parts[w]["states"].reshape(T, layers, -1, U, H)
+            states = merged("states", 2).reshape(T, layers, E * U, H)
+        for w in busy:
+            self._act_s += parts[w]["act_s"]
+        return EpisodeRecord(
+            obs=merged("obs", 1),
+            actions=merged("actions", 1),
+            rewards=merged("rewards", 1),
+            dones=merged("dones", 1),
+            infos=[[parts[e % W]["infos"][t][e // W] for e in range(E)] for t in range(T)],
+            states=states,
+            taken=merged("taken", 1) if "taken" in first else None,
+        )
+
+    def _land(self) -> None:
+        """Gather and drop episodes still in flight (the trainer stopped before using them), so
+        that the next command's answer is its own."""
+        if self._flying is not None:
+            self.finish_episodes()
 
     # -- VecMultiAgentEnv ----------------------------------------------------------------------
 
@@ -277,10 +432,12 @@ class WorldVecEnv:
     def timings(self) -> dict[str, float]:
         """Seconds spent in plan generation/execution ('world'), in selection, in building
         observations (summed over worlds, i.e. CPU time across workers) and, with workers,
-        the wall time the trainer waited on them ('workers_wall')."""
+        the wall time the trainer waited on them ('workers_wall') and their CPU seconds in the
+        policy of `start_episodes` ('policy')."""
         if self.workers == 0:
             rows = [s.timings() for s in self._slots]
         else:
+            self._land()
             rows = []
             for conn in self._conns:
                 conn.send(("timings", None))
@@ -289,9 +446,14 @@ class WorldVecEnv:
         out = {k: float(sum(r[k] for r in rows)) for k in ("world", "selection", "observe")}
         if self.workers:
             out["workers_wall"] = self._rpc_s
+            out["policy"] = self._act_s
         return out
 
     def close(self) -> None:
+        try:  # episodes still in flight: their answer comes before the close's
+            self._land()
+        except (WorkerError, OSError, EOFError):
+            self._flying = None
         for conn in self._conns:
             try:
                 conn.send(("close", None))
