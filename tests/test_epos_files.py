@@ -143,3 +143,44 @@ def test_recomputations_select_the_same_in_either_layout(tmp_path, monkeypatch, 
         exact = GenericRun(data.problem(), config).run(measure_bytes=False, run=0)
         fast = run_fast(data.problem(sparse=True), config)
         assert fast.selected == exact.selected and fast.global_cost == exact.global_cost
+
+
+@pytest.mark.parametrize("cost", GLOBAL_COSTS)
+def test_leaves_switching_between_equal_plans(tmp_path, cost):
+    # every plan repeated (the same vector, another cost) and plans of two ones: leaves keep
+    # switching between plan indices with equal vectors while G stays the same, the case where the
+    # default's leaves (whose base it never forms: G − the held plan) must tell a changed base
+    # from a changed index; default and --exact must agree, bytes included
+    rng = np.random.default_rng(11)
+    dim, data = 40, {}
+    for a in range(21):
+        base = np.zeros((6, dim))
+        for row in base:
+            row[rng.choice(dim, 2, replace=False)] = 1.0
+        values = np.concatenate([base, base[rng.permutation(6)]])
+        data[a] = (values, np.round(rng.random(12), 2) * (a % 3 != 0))  # a third of agents: all costs 0
+    folder = write_dataset(tmp_path, data, (rng.random(dim) < 0.3).astype(float))
+    ds = read_dataset(folder)
+    for alpha, beta in ((0.0, 0.0), (0.1, 0.2)):
+        config = EposConfig(global_cost=cost, iterations=25, arithmetic="reference", seed=4, alpha=alpha, beta=beta)
+        exact = GenericRun(ds.problem(), config).run(measure_bytes=True, run=0)
+        fast = run_fast(ds.problem(sparse=True), config, measure_bytes=True)
+        assert fast.selected == exact.selected and fast.global_cost == exact.global_cost
+        assert (fast.messages, fast.bytes) == (exact.messages, exact.bytes)
+
+
+@pytest.mark.parametrize("seed,cost", [(4, "var"), (7, "sqr"), (12, "var"), (7, "epos-rmse")])
+def test_leaves_whose_swaps_leave_G_as_it_was(tmp_path, seed, cost):
+    # plans of a single one in 5–6 dimensions: two leaves trading e_i for e_j leave G exactly as it
+    # was while both bases change, so a leaf's base must count as changed when its held plan index
+    # does, G or no G (a default that looked at G alone reused stale objectives on these seeds)
+    rng = np.random.default_rng(seed)
+    dim, agents = int(rng.integers(3, 7)), int(rng.integers(6, 30))
+    plans = int(rng.integers(2, dim + 1))
+    data = {a: (np.eye(dim)[rng.choice(dim, plans, replace=False)], np.zeros(plans)) for a in range(agents)}
+    ds = read_dataset(write_dataset(tmp_path, data, (rng.random(dim) < 0.5).astype(float)))
+    config = EposConfig(global_cost=cost, iterations=20, arithmetic="reference", seed=seed)
+    exact = GenericRun(ds.problem(), config).run(measure_bytes=True, run=0)
+    fast = run_fast(ds.problem(sparse=True), config, measure_bytes=True)
+    assert fast.selected == exact.selected and fast.global_cost == exact.global_cost
+    assert (fast.messages, fast.bytes) == (exact.messages, exact.bytes)

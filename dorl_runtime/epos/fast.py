@@ -31,6 +31,7 @@ from dorl_runtime.epos.rng import JavaRandomBank, agent_seed
 from dorl_runtime.epos.tree import Tree, order_members
 
 _DENSE_BATCH_ELEMENTS = 1 << 22  # cap on B·L·D floats per dense scoring batch
+_all = np.logical_and.reduce  # the ufunc itself: ndarray.all goes through a Python-level wrapper first
 
 
 def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = False, run: int = 0) -> EposResult:
@@ -45,7 +46,8 @@ def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = 
         sparse = SparseRun(problem, config)
         if measure_bytes:
             d, count = problem.dim, _ByteCount(sparse.order, sparse.tree, run)
-            sparse.on_iteration = lambda r, it, G, gd, gq: count(it, int(r.n_sent[0]), r.new[: r.u, :d], r.sel_sent)
+            # whole rows (response | zeroed scratch | local sums): compared whole, sized by their first d
+            sparse.on_iteration = lambda r, it, G, gd, gq: count(it, int(r.n_sent[0]), r.new[: r.u], r.sel_sent, d)
         return sparse.run()
     return GenericRun(problem, config).run(measure_bytes=measure_bytes, run=run)
 
@@ -196,25 +198,30 @@ class _ByteCount:
         self.n_inner = int((tree.n_children > 0).sum())
         self.last_sel: np.ndarray | None = None
 
-    def __call__(self, it: int, agents: int, responses: np.ndarray, selected: np.ndarray | None = None) -> int:
+    def __call__(self, it: int, agents: int, responses: np.ndarray, selected: np.ndarray | None = None,
+                 dim: int | None = None) -> int:
         """Bytes of iteration `it`; `responses` (U, D) holds the subtrees' responses by heap
         position as sent up, so row 0, the root's, is the global response sent down;
-        `selected`, each position's plan index, lets the leaves be compared by index alone."""
+        `selected`, each position's plan index, lets the leaves be compared by index alone.
+        With `dim`, each row's response is its first `dim` columns and the rest are compared with
+        it (a row whose extra columns alone changed is sized again, to the same size): whole
+        contiguous rows compare several times faster than their [:, :dim] slices."""
         if self.count == 0:
             return 0
+        dim = responses.shape[1] if dim is None else dim
         if self.last is None:
             self.last = responses.copy()
-            self.sizes[:] = wire_size.vector_sizes(responses)
+            self.sizes[:] = wire_size.vector_sizes(responses[:, :dim])
         else:
             if selected is None or self.last_sel is None:
-                changed = (~(responses == self.last).all(axis=1)).nonzero()[0]
+                changed = (~_all(responses == self.last, axis=1)).nonzero()[0]
             else:  # a leaf whose index changed may still send an equal vector: sized again, the same
                 m = self.n_inner
-                changed = np.concatenate([(~(responses[:m] == self.last[:m]).all(axis=1)).nonzero()[0],
+                changed = np.concatenate([(~_all(responses[:m] == self.last[:m], axis=1)).nonzero()[0],
                                           m + (selected[m:] != self.last_sel[m:]).nonzero()[0]])
             if changed.size:
                 self.last[changed] = responses[changed]
-                self.sizes[changed] = wire_size.vector_sizes(self.last[changed])
+                self.sizes[changed] = wire_size.vector_sizes(self.last[changed][:, :dim])
         if selected is not None:
             self.last_sel = selected.copy()
         per = wire_size.int_size(it)

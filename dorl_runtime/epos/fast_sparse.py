@@ -39,6 +39,8 @@ from dorl_runtime.epos.problem import EposConfig, EposProblem, EposResult
 from dorl_runtime.epos.rng import JavaRandomBank, agent_seed
 from dorl_runtime.epos.tree import Tree, order_members
 
+_any = np.logical_or.reduce  # the ufunc itself: ndarray.any goes through a Python-level wrapper first
+
 _SHORTCUT_LIMIT = float(2**40)  # squared errors below this stay distinct through /D and sqrt
 _EXACT_LIMIT = float(2**52)  # every moment and response value below this is an exact integer
 # near-tie band of the reference-arithmetic mode: candidates whose moment-form objective lies within
@@ -75,7 +77,7 @@ def _top_to_bottom(cols: np.ndarray) -> np.ndarray:
     return np.add.reduce(cols, axis=0)
 
 
-_SCAN_ROWS = 6  # up to this many candidates a row scan beats the dims-first reduction
+_SCAN_ROWS = 10  # up to this many candidates a row scan beats the dims-first reduction (measured: ~12)
 
 
 def _unique(keys: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
@@ -118,6 +120,10 @@ class _Group:
         # iteration): `_plans` clears a row whenever its base differs from the last iteration's
         self.cache_vals = np.full(batch.s1.shape, np.nan)
         self.obj = None  # the last iteration's objective (unweighted runs)
+        # leaves after the first iteration: base = G − the held plan's vector, never materialised
+        # (see `SparseRun._plans`); hsel: the held plans the last objective was computed on
+        self.lazy = False
+        self.hsel: np.ndarray | None = None
 
 
 class SparseRun:
@@ -166,7 +172,7 @@ class SparseRun:
         # plans laid out sparsely, with their moments, whichever arithmetic decides
         layout = self.model if self.model.integral else GlobalCost.build(
             self.model.name, self.model.goal, self.dim, integral=True)
-        n_inner = int((tree.n_children > 0).sum())
+        self.n_inner = n_inner = int((tree.n_children > 0).sum())
         spans = [(n_inner, self.u)] if n_inner < self.u else []
         for lvl in reversed(tree.levels):
             a, b = int(lvl[0]), min(int(lvl[-1]) + 1, n_inner)
@@ -189,9 +195,15 @@ class SparseRun:
         for gr in self.groups:  # (Σp² − 2Σg·p)/2 per plan, folded once
             gr.half_plan_sq = 0.5 * (gr.batch.s2 - 2.0 * gr.batch.sw)
             gr.weights = Weights.of(self.alpha[gr.a : gr.b], self.beta[gr.a : gr.b])
-        self.lin_w = np.zeros((self.dim, 3))  # columns: 1, g, G (G refreshed each iteration)
-        self.lin_w[:, 0] = 1.0
-        self.lin_w[:, 1] = self.goal
+        self.G_wide = np.zeros(self.width)  # G, then zeros: as wide as a row (refreshed each iteration)
+        self.goal_wide = np.zeros(self.width)
+        self.goal_wide[: self.dim] = self.goal
+        # columns: 1, g, G (G refreshed each iteration); rows past D are zero, so whole rows of the
+        # children's changes multiply it (see `_children`)
+        self.lin_w = np.zeros((self.width, 3))
+        self.G_minus_g = np.zeros(self.width)
+        self.lin_w[: self.dim, 0] = 1.0
+        self.lin_w[: self.dim, 1] = self.goal
         self.n_fresh = tree.subtree.astype(np.float64)
         self.n_full = np.full(self.u, float(self.u))
         self.all_kept = np.ones(self.u, dtype=bool)
@@ -220,6 +232,7 @@ class SparseRun:
         appr_ext = np.ones(u * k + 1, dtype=bool)  # approvals, plus the True used as path padding
         approvals = appr_ext[: u * k].reshape(u, k)
         G = np.zeros(D)
+        G_last = None
         gd = gq = 0.0
         res = EposResult(engine="fast")
         history: tuple[list, list, list, list] = ([], [], [], [])  # G, Σ local, Σ local², selections
@@ -227,17 +240,22 @@ class SparseRun:
         for it in range(self.cfg.iterations):
             fresh = it == 0
             self.G, self.G_ref = G, None  # G_ref: G's cost in the reference's arithmetic, when needed
+            self.G_same = G_last is not None and bool(np.array_equal(G, G_last))
+            G_last = G
+            self.G_wide[:D] = G
+            self.G_moments = None  # (ΣG, ‖G‖², Σg·G), when a leaf group needs them
             n = self.n_fresh if fresh else self.n_full
             prev_sel = sel.copy()
             held_prev, new = held, spare
+            self.held_now = held_prev
             agg, prev_agg = prev_agg, agg
             if self.sq_form:
-                self.G_minus_g, gm = G - self.goal, None
-                r = self.G_minus_g
+                r, gm = self.G_minus_g[:D], None
+                np.subtract(G, self.goal, out=r)
                 self.sq_G = float(np.einsum("i,i->", r, r))  # ‖G − g‖²
             else:
-                self.lin_w[:, 2] = G
-                gm = (G.sum(), float(G @ G), float(G @ self.goal))
+                self.lin_w[:D, 2] = G
+                gm = self.G_moments = (G.sum(), float(G @ G), float(G @ self.goal))
             for gr in self.groups:
                 if gr.inner:
                     take = self._children(gr, held_prev, new, agg, prev_agg, gm, gd, gq, n, fresh)
@@ -255,7 +273,10 @@ class SparseRun:
             if not fresh:
                 rev = (~kept).nonzero()[0]
                 if rev.size:
-                    held[rev], agg[rev], sel[rev] = held_prev[rev], prev_agg[rev], prev_sel[rev]
+                    held[rev], sel[rev] = held_prev[rev], prev_sel[rev]
+                    # a leaf's agg row is zero in both buffers: only nodes with children revert it
+                    inner = rev[: np.searchsorted(rev, self.n_inner)]
+                    agg[inner] = prev_agg[inner]
             for store, value in zip(history, (G, gd, gq, sel[self.problem_order].tolist())):
                 store.append(value)
             if final:
@@ -281,7 +302,11 @@ class SparseRun:
             take = gr.has
             vec = nc[:, :, :D].sum(axis=1)
         else:
-            d = nc[:, :, :D] - pc[:, :, :D]  # zero for a missing or unchanged child
+            # zero for a missing or unchanged child; whole rows, zeroed past D (contiguous operands:
+            # elementwise operations on [:, :D] slices run 3–4× slower), so d's products and sums
+            # over rows are those over its first D columns (exact integers either way)
+            d = nc - pc
+            d[:, :, D:] = 0.0
             if not self.weighted and not d.any():
                 # no child changed: every combination is the same response, so each node's valid
                 # combinations tie exactly in either arithmetic (and draw as the reference draws)
@@ -317,7 +342,8 @@ class SparseRun:
         if fresh:
             mine[:, :D] = vec
         else:  # A = A_prev + Σ of the accepted changes (exact integers)
-            np.add(prev_agg[gr.a : gr.b, :D], (take[:, None, :].astype(np.float64) @ d)[:, 0, :], out=mine[:, :D])
+            # whole rows: d is zero past D, and the local sums past D are overwritten below
+            np.add(prev_agg[gr.a : gr.b], (take[:, None, :].astype(np.float64) @ d)[:, 0, :], out=mine)
         # the local-cost sums are real: added child by child, as the cores add them
         chosen = np.where(take[:, :, None], nc[:, :, D + 1 :], pc[:, :, D + 1 :])  # (B, k, 2)
         acc = chosen[:, 0]
@@ -348,7 +374,7 @@ class SparseRun:
         if rest.size:
             uniq, inv = _unique(bs[rest] * C + canon[rest], (int(bs.max()) + 1) * C)
             ub, uc = uniq // C, uniq % C
-            x = np.einsum("mk,mkd->md", self.bits[uc], d[ub])
+            x = np.einsum("mk,mkd->md", self.bits[uc], d[ub][:, :, : self.dim])
             x += self.G
             out[rest] = self._reference_costs(x, s1[ub, uc], s2[ub, uc])[inv]
         return out
@@ -383,27 +409,55 @@ class SparseRun:
         batch, D, n, m = gr.batch, self.dim, float(self.dim), bs.size
         means = s1 / n
         cols = gr.local_idx[bs, ls]  # (M, K), padded with D
-        x = gr.ext[bs[:, None], cols] + (1.0 if batch.val is None else batch.val[bs, ls])
+        x = self._base_at(gr, bs, cols) + (1.0 if batch.val is None else batch.val[bs, ls])
         x -= means[:, None]
         x *= x
         if m <= max(_SCAN_ROWS, 1) or not (bs[1:] >= bs[:-1]).all():  # (any order: row by row)
-            terms = gr.ext[bs, : D + 1]  # a copy, with the scratch column D, where padding lands
+            terms = self._base_rows(gr, bs)  # a copy, with the scratch column D, where padding lands
             terms -= means[:, None]
             terms *= terms
             terms[np.arange(m)[:, None], cols] = x
             return _left_to_right(terms[:, :D]) / n
         counts = np.bincount(bs)
         agents = counts.nonzero()[0]
-        terms = np.repeat(np.ascontiguousarray(gr.ext[agents, : D + 1].T), counts[agents], axis=1)  # (D + 1, M)
+        terms = np.repeat(np.ascontiguousarray(self._base_rows(gr, agents).T), counts[agents], axis=1)  # (D + 1, M)
         terms -= means
         terms *= terms
         terms[cols, np.arange(m)[:, None]] = x
         return _top_to_bottom(terms[:D]) / n
 
+    def _base_rows(self, gr: _Group, idx: np.ndarray) -> np.ndarray:
+        """Rows idx of the group's bases with their scratch column (0), (len, D + 1): a copy."""
+        if gr.lazy:  # G − the held plan's vector: the same operation as the materialised base's
+            return self.G_wide[: self.dim + 1] - self.held_now[gr.a + idx, : self.dim + 1]
+        return gr.ext[idx, : self.dim + 1]
+
+    def _base_at(self, gr: _Group, bs: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Entries cols (M, K) of the bases of agents bs (M,); column D reads as 0."""
+        if gr.lazy:
+            return self.G_wide[cols] - self.held_now[(gr.a + bs)[:, None], cols]
+        return gr.ext[bs[:, None], cols]
+
+    def _leaf_moments(self, gr: _Group):
+        """Σbase, Σbase² and Σg·base of a lazy leaf group's bases G − o (o its held plan's
+        vector): ΣG − Σo, ‖G‖² − 2·G·o + Σo², Σg·G − Σg·o, from G's moments and the held plan's
+        (exact integers, so equal to the sums over the formed bases)."""
+        if self.G_moments is None:
+            G = self.G
+            self.G_moments = (G.sum(), float(G @ G), float(G @ self.goal))
+        g1, g2, gg = self.G_moments
+        batch, rows, h = gr.batch, gr.rows, gr.hsel
+        at = self.G_wide[gr.local_idx[rows, h]]  # G at the held plan's entries (padding: 0)
+        go = np.add.reduce(at if batch.val is None else at * batch.val[rows, h], axis=1)
+        b1 = g1 - batch.s1[rows, h]
+        b2 = g2 - 2.0 * go + batch.s2[rows, h]
+        bg = None if self.model.goal is None else gg - batch.sw[rows, h]
+        return b1, b2, bg
+
     def _plan_vectors(self, gr: _Group, bs: np.ndarray, ls: np.ndarray) -> np.ndarray:
         """The responses base + p of plans ls of agents bs, one a row (M, D); exact integers."""
         batch, D = gr.batch, self.dim
-        x = gr.ext[bs, : D + 1]  # the base and its scratch column (padding lands there): a copy
+        x = self._base_rows(gr, bs)  # the base and its scratch column (padding lands there): a copy
         cols = gr.local_idx[bs, ls]  # (M, K), padded with D
         x[np.arange(bs.size)[:, None], cols] += 1.0 if batch.val is None else batch.val[bs, ls]
         return x[:, :D]
@@ -484,14 +538,31 @@ class SparseRun:
 
     def _plans(self, gr: _Group, G, held_prev, agg, prev_agg, gd, gq, prev_sel, n, sel, new) -> None:
         """`kernels.plan_objective` and `subtree_response` for the group, from moments and gathers."""
-        gr.ext, gr.ext_prev = gr.ext_prev, gr.ext
-        a, b, batch, rows, ext, D = gr.a, gr.b, gr.batch, gr.rows, gr.ext, self.dim
+        a, b, batch, rows, D = gr.a, gr.b, gr.batch, gr.rows, self.dim
         mine = agg[a:b]
-        base = ext[:, :D]
-        np.subtract(G, held_prev[a:b, :D], out=base)  # G − own_prev − A_prev, exactly
-        if gr.inner:
-            base += mine[:, :D]
-        moved = (base != gr.ext_prev[:, :D]).any(axis=1).nonzero()[0]  # the agents whose base changed
+        # a leaf's base is G − its held plan's vector (held_prev's row is that vector, zero past
+        # D): after the first iteration leaves never form it whole; their moments come from G's
+        # and the held plan's, and the few rows a recomputation needs are formed on demand
+        # (`_base_rows`). Their base is as last time when G and the held plan index are (a plan
+        # index that changed to an equal vector only costs a recomputation).
+        gr.lazy = not gr.inner and prev_sel[a] >= 0
+        if gr.lazy:
+            hsel = prev_sel[a:b]
+            moved = rows if gr.hsel is None or not self.G_same else (hsel != gr.hsel).nonzero()[0]
+            gr.hsel = hsel
+            ext = base = None
+        else:
+            gr.ext, gr.ext_prev = gr.ext_prev, gr.ext
+            ext = gr.ext
+            base = ext[:, :D]
+            # G − own_prev − A_prev, exactly, over whole rows: this numpy runs elementwise operations on
+            # the [:, :D] slices of W-wide rows 3–4× slower than on contiguous blocks; the columns past
+            # D (scratch, local sums) come out as garbage and are zeroed, so whole rows compare as bases
+            np.subtract(self.G_wide, held_prev[a:b], out=ext)
+            if gr.inner:
+                ext += mine
+            ext[:, D:] = 0.0
+            moved = _any(ext != gr.ext_prev, axis=1).nonzero()[0]  # the agents whose base changed
         if moved.size:
             gr.cache_vals[moved] = np.nan
         if not self.weighted and gr.obj is not None and not moved.size:
@@ -507,28 +578,38 @@ class SparseRun:
         out = new[a:b]
         out[:, :D] = mine[:, :D]
         new.ravel()[gr.scatter_idx[rows, chosen]] += 1.0 if batch.val is None else batch.val[rows, chosen]
+        out[:, D] = 0.0  # the scratch column the padding dirtied: whole rows then compare as responses
         np.add(mine[:, D + 1 :], batch.local[rows, chosen], out=out[:, D + 1 :])  # as `kernels.subtree_response`
 
     def _plan_objective(self, gr: _Group, base, ext, held_prev, mine, prev_agg, gd, gq, prev_sel, n) -> np.ndarray:
         """The group's objective of every own plan on its base: (B, L), +inf on padding."""
         a, b, batch, D = gr.a, gr.b, gr.batch, self.dim
-        gathered = ext.ravel()[gr.gather_idx]
+        if gr.lazy:  # base = G − held plan, at each plan's entries (padding: column D, 0 in both)
+            gathered = self.G_wide[gr.local_idx] - self.held_now.ravel()[gr.scatter_idx]
+        else:
+            gathered = ext.ravel()[gr.gather_idx]
         dots = np.add.reduce(gathered if batch.val is None else gathered * batch.val, axis=-1)
         if self.shortcut:
             # ‖base + p − g‖² = (‖base‖² − 2Σg·base + ‖g‖²) + 2·(Σbase·p + (Σp² − 2Σg·p)/2): the
             # bracket is the same for all of an agent's plans, so the rest orders them, ties included
             obj = dots + gr.half_plan_sq
         else:
-            b2 = np.einsum("ij,ij->i", base, base)
-            # Σg·base; var has no goal (and ignores Σg·x): one pass over the bases saved
-            bg = None if self.model.goal is None else np.einsum("ij,j->i", base, self.goal)  # (faster than @ here)
+            if gr.lazy:
+                b1, b2, bg = self._leaf_moments(gr)
+            else:
+                # whole rows (zero past D): exact integer sums either way, contiguous operands faster
+                b2 = np.einsum("ij,ij->i", ext, ext)
+                # Σg·base; var has no goal (and ignores Σg·x): one pass over the bases saved (einsum:
+                # faster than @ here)
+                bg = None if self.model.goal is None else np.einsum("ij,j->i", ext, self.goal_wide)
             if self.sq_form:
                 dots += gr.half_plan_sq
                 dots *= 2.0
                 dots += (b2 - 2.0 * bg + self.model.gg)[:, None]
                 obj = self._from_sq(dots)
             else:
-                b1 = np.add.reduce(base, axis=1)
+                if not gr.lazy:
+                    b1 = np.add.reduce(ext, axis=1)
                 s1, s2 = b1[:, None] + batch.s1, b2[:, None] + 2.0 * dots + batch.s2
                 obj = self.model.from_moments(s1, s2, batch.sw if bg is None else bg[:, None] + batch.sw)
             g = obj
