@@ -47,8 +47,7 @@ def test_fly_equals_evaluate(method):
     assert all(not any(e["missing"].values()) for e in got["episodes"])
 
 
-@pytest.mark.starts_no_swarm
-def test_fly_refuses_bad_options_before_starting():
+def test_fly_refuses_bad_options_before_starting():  # on the lane: it checks that no agent runs anywhere
     proc = dorl("swarm", "fly", "--method", "greedy", "--policy", "x.npz", check=False)
     assert proc.returncode == 2 and "greedy method flies no policy" in proc.stderr
     proc = dorl("swarm", "fly", "--policy", "nowhere.npz", check=False)
