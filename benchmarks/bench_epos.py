@@ -2,6 +2,13 @@
 
     python benchmarks/bench_epos.py            # the targets: 16 and 1 024 agents
     python benchmarks/bench_epos.py --quick    # smaller, for a smoke run
+    python benchmarks/bench_epos.py --periods 25 --compare /tmp/old-checkout --pairs 3
+
+--periods: the calls training makes — the EPOS problems of 25 episodes × 8 periods of a World
+(16 drones, dense testbed, random directions, fixed seeds) — timed per call (best of --repeats,
+thread CPU), with the part spent in the sparse path's set-up (`SparseRun(...)`) apart; with
+--compare, alternated with another checkout's code in fresh processes, pair by pair, which
+also checks that both select the same plans.
 
 A plan covers 64 cells × 30 minutes = 1 920 dimensions and senses one cell per minute of
 hovering (10–27 ones). Prints, per size: the fast path's wall time for the whole run (best of a
@@ -13,8 +20,13 @@ with the figures: on 2 shared cores it moves the numbers a lot.
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -74,11 +86,94 @@ def bench(agents: int, iterations: int, repeats: int, cores: bool, beta: float) 
     print(line, flush=True)
 
 
+def world_calls(episodes: int):
+    """The selector and its (candidates, goal, seed) of every period of `episodes` episodes."""
+    from dorl_runtime.config import ScenarioConfig
+    from dorl_runtime.env.traffic.testbed import load_testbed
+    from dorl_runtime.env.world import World
+    from dorl_runtime.methods.selectors import make_selector
+
+    cfg = ScenarioConfig(drones=16, periods=8)
+    selector = make_selector("auto", cfg)
+    calls = []
+
+    class Recording:
+        def select(self, candidates, goal, *, seed):
+            calls.append((candidates, goal.copy(), seed))
+            return selector.select(candidates, goal, seed=seed)
+
+    world = World(cfg, load_testbed("dense").values, Recording())
+    rng = np.random.default_rng(1)
+    for ep in range(episodes):
+        world.reset(seed=ep)
+        while not world.done:
+            world.step(rng.integers(0, 9, size=world.U))
+    return selector, calls
+
+
+def periods(episodes: int, repeats: int) -> dict:
+    """Per-call thread CPU of the training's EPOS calls: the whole `select`, and the set-up."""
+    from dorl_runtime.epos.fast_sparse import SparseRun
+
+    selector, calls = world_calls(episodes)
+    problems = [(EposProblem(plans=tuple(PlanSet.from_padded(c.padded, c.costs, c.dim) for c in cands), goal=goal),
+                 selector.config(seed)) for cands, goal, seed in calls]
+    chosen = []
+    _, select_s, _ = best_of(lambda: chosen.append([selector.select(c, g, seed=s).indices for c, g, s in calls]),
+                             repeats)
+    _, setup_s, _ = best_of(lambda: [SparseRun(p, c) for p, c in problems], repeats)
+    digest = hashlib.sha256(repr(chosen[0]).encode()).hexdigest()[:16]
+    assert all(c == chosen[0] for c in chosen), "selections changed between repeats"
+    return {"calls": len(calls), "select_ms": 1e3 * select_s / len(calls), "setup_ms": 1e3 * setup_s / len(calls),
+            "selections": digest, "load": os.getloadavg()[0]}
+
+
+def compare(args) -> None:
+    """Alternate the other checkout's --periods run and this one's in fresh processes."""
+    here = Path(__file__).resolve().parents[1]
+    versions = {"before": Path(args.compare).resolve(), "after": here}
+    print(f"before: {versions['before']}\nafter:  {here}\nload average {os.getloadavg()[0]:.2f} on "
+          f"{os.cpu_count()} cores; per call: thread CPU, best of {args.repeats}")
+    ratios = []
+    for pair in range(1, args.pairs + 1):
+        got = {}
+        for name, root in versions.items():
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--periods", str(args.periods),
+                   "--repeats", str(args.repeats), "--json"]
+            out = subprocess.run(cmd, cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
+                                 capture_output=True, text=True)
+            line = next((l for l in reversed(out.stdout.splitlines()) if l.startswith("{")), None)
+            if out.returncode or line is None:
+                raise SystemExit(f"{name} run failed ({root}):\n{out.stderr[-2000:]}")
+            r = got[name] = json.loads(line)
+            print(f"{pair:>4} {name:7} load {r['load']:5.2f}: select {r['select_ms']:6.3f} ms/call, "
+                  f"of which set-up {r['setup_ms']:6.3f} ms ({r['calls']} calls, selections {r['selections']})",
+                  flush=True)
+        same = got["before"]["selections"] == got["after"]["selections"]
+        ratios.append((got["after"]["select_ms"] / got["before"]["select_ms"],
+                       got["after"]["setup_ms"] / got["before"]["setup_ms"]))
+        print(f"     after / before: select {ratios[-1][0]:.2f}, set-up {ratios[-1][1]:.2f}; same selections: {same}")
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="Small sizes only.")
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--periods", type=int, default=0, metavar="EPISODES",
+                    help="Time the EPOS calls of this many World episodes (training's calls).")
+    ap.add_argument("--compare", metavar="CHECKOUT", help="With --periods: alternate another checkout's code.")
+    ap.add_argument("--pairs", type=int, default=3)
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.periods:
+        if args.compare:
+            compare(args)
+        elif args.json:
+            print(json.dumps(periods(args.periods, args.repeats)))
+        else:
+            print(periods(args.periods, args.repeats))
+        return
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     if args.quick:
         bench(16, 10, 3, cores=True, beta=0.0)

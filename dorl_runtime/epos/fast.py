@@ -42,8 +42,9 @@ def run_fast(problem: EposProblem, config: EposConfig, *, measure_bytes: bool = 
     the reference's order, so it selects what the generic path selects); others the generic
     batched path below.
     """
-    if problem.integral and (problem.model(config).integral or reference_mode_fits(problem, config)):
-        sparse = SparseRun(problem, config)
+    model = problem.model(config) if problem.integral else None
+    if model is not None and (model.integral or reference_mode_fits(problem, config)):
+        sparse = SparseRun(problem, config, model=model)  # checked here: not again
         if measure_bytes:
             d, count = problem.dim, _ByteCount(sparse.order, sparse.tree, run)
             # whole rows (response | zeroed scratch | local sums): compared whole, sized by their first d

@@ -89,14 +89,14 @@ def _unique(keys: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
     return present.nonzero()[0], rank[keys]
 
 
-class _Group:
-    """Static tables of one decision group: the positions a..b−1, which decide together."""
+class _GroupShape:
+    """The tables of one decision group (positions a..b−1, which decide together) that depend on
+    the tree alone: shared, read-only, by every run of the same shape (see `_Shape`)."""
 
-    def __init__(self, a: int, b: int, batch: PlanBatch, tree: Tree, k: int, dim: int, width: int) -> None:
+    def __init__(self, a: int, b: int, tree: Tree, k: int, dim: int, width: int) -> None:
         u = tree.size
         self.a, self.b = a, b
         self.pos = np.arange(a, b)
-        self.batch = batch
         self.rows = np.arange(b - a)
         self.ch = tree.children[a:b]  # (B, k), u where a child is missing
         self.has = tree.has_child[a:b]
@@ -104,17 +104,139 @@ class _Group:
         self.c0, self.c1 = min(k * a + 1, u), min(k * b + 1, u)  # the children, contiguous
         self.full = bool(self.has.all())
         self.combo_pad = np.where(valid_combinations(tree.n_children[a:b], k), 0.0, np.inf)
+        self.batch_off = (np.arange(b - a) * (dim + 1))[:, None, None]  # PlanBatch.flat_idx's row offsets
+        self.wide_off = (np.arange(b - a) * width)[:, None, None]  # offsets of rows `width` wide
+        self.zero_weights = Weights.of(np.zeros(b - a), np.zeros(b - a))  # the weights of an unweighted run
+        for arr in (self.pos, self.rows, self.combo_pad, self.batch_off, self.wide_off):
+            arr.setflags(write=False)
+
+
+class _Shape:
+    """What a run's set-up derives from the membership, k and D alone — the heap order, the tree,
+    its decision groups, the approval paths. A world's every period has the same drones, so this
+    is built once and shared, read-only (every array is write-protected), by all runs of that
+    shape (`_shape`) instead of once a period."""
+
+    def __init__(self, ids: tuple[int, ...], k: int, dim: int) -> None:
+        self.order = order_members(ids)
+        index_of = {aid: i for i, aid in enumerate(ids)}
+        self.pidx = np.array([index_of[a] for a in self.order])  # position -> problem index
+        self.problem_order = np.argsort(self.pidx)
+        self.u = u = len(ids)
+        self.tree = tree = Tree(u, k)
+        self.bits = combination_bits(k).astype(np.float64)  # (C, k)
+        # decision groups: all leaves first (they need nothing from this iteration), then the
+        # inner nodes depth by depth, deepest first; heap order makes each a block of positions
+        self.n_inner = n_inner = int((tree.n_children > 0).sum())
+        spans = [(n_inner, u)] if n_inner < u else []
+        for lvl in reversed(tree.levels):
+            a, b = int(lvl[0]), min(int(lvl[-1]) + 1, n_inner)
+            if a < b:
+                spans.append((a, b))
+        self.groups = [_GroupShape(a, b, tree, k, dim, dim + 3) for a, b in spans]
+        self.n_fresh = tree.subtree.astype(np.float64)
+        self.n_full = np.full(u, float(u))
+        self.all_kept = np.ones(u, dtype=bool)
+        # path[p]: flat indices of the approvals on the way from the root down to p (a subtree is
+        # kept only if every one of them approved), padded with an always-True entry
+        self.path = np.full((u, max(len(tree.levels) - 1, 1)), u * k, dtype=np.int64)
+        for p in range(1, u):
+            q, j = p, 0
+            while q > 0:
+                self.path[p, j] = tree.parent[q] * k + tree.slot[q]
+                q, j = int(tree.parent[q]), j + 1
+        for arr in (self.pidx, self.problem_order, self.n_fresh, self.n_full, self.all_kept, self.path, self.bits,
+                    tree.children, tree.n_children, tree.has_child, tree.parent, tree.slot, tree.subtree,
+                    *tree.levels, *(a for gs in self.groups for a in (gs.ch, gs.has))):
+            arr.setflags(write=False)
+
+
+_SHAPES: dict[tuple, _Shape] = {}
+_SHAPES_MAX = 64  # distinct (membership, k, D) kept; a world uses one
+
+
+def _shape(ids: tuple[int, ...], k: int, dim: int) -> _Shape:
+    key = (ids, k, dim)
+    hit = _SHAPES.get(key)
+    if hit is None:
+        if len(_SHAPES) >= _SHAPES_MAX:
+            _SHAPES.clear()
+        hit = _SHAPES[key] = _Shape(ids, k, dim)
+    return hit
+
+
+_ELEMENTWISE_LOCAL = ("disc", "pref")  # local costs computed value by value (`costs.local_costs`)
+
+
+def _stacked_batches(plans, local_name: str, layout: GlobalCost, shape: _Shape, dim: int):
+    """Every group's `PlanBatch` and plan columns (B, L, K) from one stacked layout of all the
+    agents' plans, or None where that layout does not apply.
+
+    `PlanBatch.build` asks each plan set for its Σp, Σp², Σg·p and lays them out group by group;
+    for unit plans (0/1, the drones') of one count L per agent, one (U, L, K) index array gives
+    them all at once: Σp = Σp² = the count of real entries and Σg·p = Σ of g at them, exact
+    integers, so the same bits whatever the order or the padding (zeros added). A goal with a
+    −0.0 could change a sum's sign of zero with the padding, and one so large that the sums
+    stop being exact could change their rounding: both take `PlanBatch.build`.
+    """
+    L = len(plans[0])
+    if not all(p.unit and len(p) == L for p in plans):
+        return None
+    goal = layout.goal
+    kmax = max(p.idx.shape[1] for p in plans)
+    if goal is not None and (bool(np.any(np.signbit(goal) & (goal == 0.0)))
+                             or float(np.abs(goal).max(initial=0.0)) * kmax >= _EXACT_LIMIT):
+        return None
+    u = len(plans)
+    idx = np.full((u, L, kmax), dim, dtype=np.int64)
+    costs = np.empty((u, L))
+    for r, p in enumerate(plans):
+        idx[r, :, : p.idx.shape[1]] = p.idx
+        costs[r] = p.costs
+    if local_name in _ELEMENTWISE_LOCAL:
+        lc = local_costs(local_name, costs)
+    else:
+        lc = np.stack([local_costs(local_name, c) for c in costs])
+    local = np.empty((u, L, 2))  # `_with_squares`: c beside c²
+    local[:, :, 0] = lc
+    np.multiply(lc, lc, out=local[:, :, 1])
+    # sums of K exact integers as matrix products (any order, the same integer): a third of the
+    # time of reductions over a short last axis
+    ones = np.ones(kmax)
+    s1 = (idx < dim).astype(np.float64) @ ones
+    g_ext = np.zeros(dim + 1)
+    if goal is not None:
+        g_ext[:dim] = goal
+    sw = np.take(g_ext, idx) @ ones
+    out = []
+    for gs in shape.groups:
+        a, b = gs.a, gs.b
+        cols = idx[a:b]
+        out.append((PlanBatch(dim, local[a:b], s1[a:b], s1[a:b].copy(), sw[a:b], None, cols + gs.batch_off, None),
+                    cols))
+    return out, 1.0 if s1.any() else 0.0
+
+
+class _Group:
+    """One decision group of a run: its shape's static tables, its plans, and its buffers."""
+
+    def __init__(self, gs: _GroupShape, batch: PlanBatch, local_idx: np.ndarray, dim: int, width: int,
+                 ext: np.ndarray, ext_prev: np.ndarray) -> None:
+        self.a, self.b, self.pos, self.rows = gs.a, gs.b, gs.pos, gs.rows
+        self.ch, self.has, self.inner, self.c0, self.c1, self.full = gs.ch, gs.has, gs.inner, gs.c0, gs.c1, gs.full
+        self.combo_pad = gs.combo_pad
+        self.batch = batch
+        a, b = gs.a, gs.b
         # plan indices re-based onto rows of `width` columns; padding points at column `dim`, a
         # scratch column that gathers read as 0 and scatters may dirty
-        idx = batch.flat_idx - (np.arange(b - a) * (dim + 1))[:, None, None]
-        self.local_idx = idx  # (B, L, K) columns of each plan's values in its row
-        self.gather_idx = idx + (np.arange(b - a) * width)[:, None, None]
+        self.local_idx = local_idx  # (B, L, K) columns of each plan's values in its row
+        self.gather_idx = local_idx + gs.wide_off
         self.scatter_idx = self.gather_idx + a * width
-        self.ext = np.zeros((b - a, width))  # the base, with a scratch column that stays 0
+        self.ext = ext  # (B, width) the base, with a scratch column that stays 0
         # last iteration's bases: the two buffers swap every iteration, so that finding the agents
         # whose base changed copies nothing; NaN never equals a base: at first every one changed
-        self.ext_prev = np.zeros((b - a, width))
-        self.ext_prev[:, :dim] = np.nan
+        # (both are the group's rows of two blocks the run allocates once for all groups)
+        self.ext_prev = ext_prev
         # reference-arithmetic costs of plans already recomputed, valid while the agent's base is
         # the one they were computed on (a converged tree repeats its bases iteration after
         # iteration): `_plans` clears a row whenever its base differs from the last iteration's
@@ -147,42 +269,45 @@ class SparseRun:
     response under every combination, so its combinations tie exactly in either arithmetic.
     """
 
-    def __init__(self, problem: EposProblem, config: EposConfig) -> None:
+    def __init__(self, problem: EposProblem, config: EposConfig, *, model: GlobalCost | None = None) -> None:
+        """`model`: `problem.model(config)` from a caller that has already checked that this path
+        fits the problem (`run_fast`); without it both are done here."""
         self.cfg = config
-        self.model: GlobalCost = problem.model(config)
-        if not problem.integral or not (self.model.integral or reference_mode_fits(problem, config)):
-            raise ValueError("the sparse fast path needs an integer problem")
-        self.order = order_members(problem.ids)
-        index_of = {aid: i for i, aid in enumerate(problem.ids)}
-        self.pidx = np.array([index_of[a] for a in self.order])
-        self.problem_order = np.argsort(self.pidx)
+        if model is None:
+            model = problem.model(config)
+            if not problem.integral or not (model.integral or reference_mode_fits(problem, config)):
+                raise ValueError("the sparse fast path needs an integer problem")
+        self.model: GlobalCost = model
         self.u, self.dim, self.k = problem.agents, problem.dim, config.children
+        shape = _shape(tuple(problem.ids), self.k, self.dim)
+        self.order, self.pidx, self.problem_order = shape.order, shape.pidx, shape.problem_order
         self.width = self.dim + 3  # response | scratch | Σ local | Σ local²
-        self.tree = tree = Tree(self.u, self.k)
+        self.tree = tree = shape.tree
         plans = [problem.plans[i] for i in self.pidx]
-        local = [local_costs(config.local_cost, ps.costs) for ps in plans]
         alpha, beta = config.weights(self.u)
         self.alpha, self.beta = alpha[self.pidx], beta[self.pidx]
         self.weighted = bool(np.any(self.alpha > 0) or np.any(self.beta > 0))
         self.bank = JavaRandomBank([agent_seed(config.seed, a) for a in self.order])
         self.goal = self.model.goal if self.model.goal is not None else np.zeros(self.dim)
-        self.bits = combination_bits(self.k).astype(np.float64)  # (C, k)
-        # decision groups: all leaves first (they need nothing from this iteration), then the
-        # inner nodes depth by depth, deepest first; heap order makes each a block of positions
+        self.bits = shape.bits
         # plans laid out sparsely, with their moments, whichever arithmetic decides
         layout = self.model if self.model.integral else GlobalCost.build(
             self.model.name, self.model.goal, self.dim, integral=True)
-        self.n_inner = n_inner = int((tree.n_children > 0).sum())
-        spans = [(n_inner, self.u)] if n_inner < self.u else []
-        for lvl in reversed(tree.levels):
-            a, b = int(lvl[0]), min(int(lvl[-1]) + 1, n_inner)
-            if a < b:
-                spans.append((a, b))
-        self.groups = [
-            _Group(a, b, PlanBatch.build(plans[a:b], local[a:b], layout), tree, self.k, self.dim, self.width)
-            for a, b in spans
-        ]
-        peak = max(float(np.abs(p.val).max()) for p in plans)
+        self.n_inner = shape.n_inner
+        stacked = _stacked_batches(plans, config.local_cost, layout, shape, self.dim)
+        if stacked is not None:
+            batches, peak = stacked
+        else:
+            local = [local_costs(config.local_cost, ps.costs) for ps in plans]
+            batches = []
+            for gs in shape.groups:
+                batch = PlanBatch.build(plans[gs.a : gs.b], local[gs.a : gs.b], layout)
+                batches.append((batch, batch.flat_idx - gs.batch_off))
+            peak = max(float(np.abs(p.val).max()) for p in plans)
+        ext, ext_prev = np.zeros((self.u, self.width)), np.zeros((self.u, self.width))
+        ext_prev[:, : self.dim] = np.nan
+        self.groups = [_Group(gs, batch, cols, self.dim, self.width, ext[gs.a : gs.b], ext_prev[gs.a : gs.b])
+                       for gs, (batch, cols) in zip(shape.groups, batches)]
         bound = self.dim * (2.0 * self.u * peak + float(np.abs(self.goal).max(initial=0.0))) ** 2
         # rmse and sqr rise with the squared error: while squared errors are exact integers that
         # stay distinct through /D and sqrt, comparing them picks the same plans and the same ties
@@ -192,9 +317,10 @@ class SparseRun:
         self.shortcut = self.sq_form and not self.weighted
         # reference arithmetic outside rmse/sqr: near ties are recomputed in the reference's order
         self.refine = not self.model.integral and not self.sq_form
-        for gr in self.groups:  # (Σp² − 2Σg·p)/2 per plan, folded once
+        for gs, gr in zip(shape.groups, self.groups):  # (Σp² − 2Σg·p)/2 per plan, folded once
             gr.half_plan_sq = 0.5 * (gr.batch.s2 - 2.0 * gr.batch.sw)
-            gr.weights = Weights.of(self.alpha[gr.a : gr.b], self.beta[gr.a : gr.b])
+            gr.weights = (Weights.of(self.alpha[gr.a : gr.b], self.beta[gr.a : gr.b]) if self.weighted
+                          else gs.zero_weights)
         self.G_wide = np.zeros(self.width)  # G, then zeros: as wide as a row (refreshed each iteration)
         self.goal_wide = np.zeros(self.width)
         self.goal_wide[: self.dim] = self.goal
@@ -204,17 +330,7 @@ class SparseRun:
         self.G_minus_g = np.zeros(self.width)
         self.lin_w[: self.dim, 0] = 1.0
         self.lin_w[: self.dim, 1] = self.goal
-        self.n_fresh = tree.subtree.astype(np.float64)
-        self.n_full = np.full(self.u, float(self.u))
-        self.all_kept = np.ones(self.u, dtype=bool)
-        # path[p]: flat indices of the approvals on the way from the root down to p (a subtree is
-        # kept only if every one of them approved), padded with an always-True entry
-        self.path = np.full((self.u, max(len(tree.levels) - 1, 1)), self.u * self.k, dtype=np.int64)
-        for p in range(1, self.u):
-            q, j = p, 0
-            while q > 0:
-                self.path[p, j] = tree.parent[q] * self.k + tree.slot[q]
-                q, j = int(tree.parent[q]), j + 1
+        self.n_fresh, self.n_full, self.all_kept, self.path = shape.n_fresh, shape.n_full, shape.all_kept, shape.path
 
     on_iteration = None  # hook: (run, iteration, G, gd, gq) -> bytes sent, for byte accounting
 
@@ -312,10 +428,12 @@ class SparseRun:
                 # combinations tie exactly in either arithmetic (and draw as the reference draws)
                 choice = reservoir_argmin_rows(gr.combo_pad, self.bank, gr.pos)
                 return self._accept(gr, accepted_children(choice, k, gr.has), nc, pc, d, agg, prev_agg, False, None)
-            gram = np.einsum("bid,bjd->bij", d, d)
+            # exact integer dot products (any order, the same integer), so BLAS's matmul gives
+            # einsum's bits at less cost
+            gram = np.matmul(d, d.transpose(0, 2, 1))
             quad = np.add.reduce((self.bits @ gram) * self.bits, axis=-1)  # (B, C): bᵀ·Gram·b
             if self.sq_form:
-                obj = quad + 2.0 * (np.einsum("bkd,d->bk", d, self.G_minus_g) @ self.bits.T)
+                obj = quad + 2.0 * ((d @ self.G_minus_g) @ self.bits.T)
                 if not self.shortcut:  # the cost itself: ‖x − g‖² = ‖G − g‖² + 2⟨G − g, Σd⟩ + ‖Σd‖²
                     obj = self._from_sq(obj + self.sq_G)
                 # else ‖x − g‖² less what every combination shares: same order, same ties
@@ -576,7 +694,7 @@ class SparseRun:
         chosen = reservoir_argmin_rows(obj, self.bank, gr.pos)
         sel[a:b] = chosen
         out = new[a:b]
-        out[:, :D] = mine[:, :D]
+        out[...] = mine  # whole rows (contiguous, faster than [:, :D]): columns D on are rewritten below
         new.ravel()[gr.scatter_idx[rows, chosen]] += 1.0 if batch.val is None else batch.val[rows, chosen]
         out[:, D] = 0.0  # the scratch column the padding dirtied: whole rows then compare as responses
         np.add(mine[:, D + 1 :], batch.local[rows, chosen], out=out[:, D + 1 :])  # as `kernels.subtree_response`
