@@ -23,10 +23,10 @@ import argparse
 import hashlib
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
+
+from checkout_ab import run_json, versions  # benchmarks/, beside this script
 
 import numpy as np
 
@@ -130,22 +130,15 @@ def periods(episodes: int, repeats: int) -> dict:
 
 def compare(args) -> None:
     """Alternate the other checkout's --periods run and this one's in fresh processes."""
-    here = Path(__file__).resolve().parents[1]
-    versions = {"before": Path(args.compare).resolve(), "after": here}
-    print(f"before: {versions['before']}\nafter:  {here}\nload average {os.getloadavg()[0]:.2f} on "
+    code = versions(args.compare, __file__)
+    print(f"before: {code['before']}\nafter:  {code['after']}\nload average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cores; per call: thread CPU, best of {args.repeats}")
     ratios = []
     for pair in range(1, args.pairs + 1):
         got = {}
-        for name, root in versions.items():
-            cmd = [sys.executable, str(Path(__file__).resolve()), "--periods", str(args.periods),
-                   "--repeats", str(args.repeats), "--json"]
-            out = subprocess.run(cmd, cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
-                                 capture_output=True, text=True)
-            line = next((l for l in reversed(out.stdout.splitlines()) if l.startswith("{")), None)
-            if out.returncode or line is None:
-                raise SystemExit(f"{name} run failed ({root}):\n{out.stderr[-2000:]}")
-            r = got[name] = json.loads(line)
+        for name, root in code.items():
+            r = got[name] = run_json(__file__, root, ["--periods", str(args.periods), "--repeats", str(args.repeats)],
+                                     name)
             print(f"{pair:>4} {name:7} load {r['load']:5.2f}: select {r['select_ms']:6.3f} ms/call, "
                   f"of which set-up {r['setup_ms']:6.3f} ms ({r['calls']} calls, selections {r['selections']})",
                   flush=True)

@@ -25,11 +25,11 @@ import argparse
 import json
 import os
 import resource
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
+
+from checkout_ab import run_json, versions  # benchmarks/, beside this script
 
 from dorl_runtime.config import ScenarioConfig
 from dorl_runtime.coordinator.learner_config import LearnerConfig
@@ -164,31 +164,20 @@ def throughput(cfg, values, args) -> None:
 
 def compare(args) -> None:
     """Alternate the other checkout's throughput run and this one's, `--pairs` times."""
-    here = Path(__file__).resolve().parents[1]
-    other = Path(args.compare).resolve()
-    if not (other / "dorl_runtime" / "__init__.py").is_file():
-        raise SystemExit(f"{other}: no dorl_runtime package there (a checkout of this repository?)")
-    versions = {"before": other, "after": here}
-    print(f"before: {other}\nafter:  {here}\n{args.pairs} pairs of {args.episodes} episodes, "
+    code = versions(args.compare, __file__)
+    print(f"before: {code['before']}\nafter:  {code['after']}\n{args.pairs} pairs of {args.episodes} episodes, "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"{'pair':>4} {'code':7} {'load':>5} {'wall s':>7} {'ep/s':>6} {'5000 ≈ min':>10} "
           f"{'trainer CPU':>11} {'workers CPU':>11} {'others CPU':>10}")
     ratios = []
     for pair in range(1, args.pairs + 1):
         got = {}
-        for name, root in versions.items():
-            # this very script, importing dorl_runtime from `root` (PYTHONPATH comes before the
-            # installed package; spawned workers inherit the path), so both measure alike
-            cmd = [sys.executable, str(Path(__file__).resolve()), "--skip-breakdown",
-                   "--episodes", str(args.episodes), "--workers", str(args.workers), "--selector", args.selector]
+        for name, root in code.items():
+            argv = ["--skip-breakdown", "--episodes", str(args.episodes), "--workers", str(args.workers),
+                    "--selector", args.selector]
             if args.torch_threads:
-                cmd += ["--torch-threads", str(args.torch_threads)]
-            env = {**os.environ, "PYTHONPATH": str(root)}
-            out = subprocess.run(cmd + ["--json"], cwd=root, env=env, capture_output=True, text=True)
-            line = next((l for l in reversed(out.stdout.splitlines()) if l.startswith("{")), None)
-            if out.returncode or line is None:
-                raise SystemExit(f"{name} run failed ({root}):\n{out.stderr[-2000:]}")
-            r = got[name] = json.loads(line)
+                argv += ["--torch-threads", str(args.torch_threads)]
+            r = got[name] = run_json(__file__, root, argv, name)  # this very script on `root`'s code
             print(f"{pair:>4} {name:7} {r['load_before']:5.2f} {r['wall_s']:7.1f} {r['episodes_per_s']:6.2f} "
                   f"{r['est_5000_s'] / 60:10.1f} {r['trainer_cpu_s']:11.1f} {r['workers_cpu_s']:11.1f} "
                   f"{r['others_cpu_s']:10.1f}", flush=True)
