@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from dorl_runtime.config import ScenarioConfig
-from dorl_runtime.coordinator.evaluators import PolicyEvaluator, ShippedPolicy
+from dorl_runtime.coordinator.evaluators import PolicyEvaluator
 from dorl_runtime.coordinator.critic import CentralCritic
 from dorl_runtime.coordinator.policy import RecurrentActor, export_policy
 from dorl_runtime.coordinator.rollout import collect, policy_actions
@@ -65,7 +65,7 @@ def test_episodes_in_the_workers_are_the_step_loop_bit_for_bit(envs, sample):
     actor, _ = networks(here.obs_dim)
     policy = export_policy(actor)
     ref, last = step_loop(here, policy, SEEDS, sample)
-    there.start_episodes(ShippedPolicy(policy), SEEDS, sample=sample, record_policy=True)
+    there.start_episodes(policy, SEEDS, sample=sample, record_policy=True)
     got = there.finish_episodes()
     for k in ("obs", "actions", "rewards", "dones", "states", "taken"):
         a, b = ref[k], getattr(got, k)
@@ -101,27 +101,27 @@ def test_a_flight_nobody_collects_does_not_disturb_what_follows(envs):
     here, there = envs
     actor, _ = networks(here.obs_dim)
     policy = export_policy(actor)
-    there.start_episodes(ShippedPolicy(policy), SEEDS, sample=True)
+    there.start_episodes(policy, SEEDS, sample=True)
     # a reset answers with its own observations, not with the episodes still in flight
     assert np.array_equal(there.reset([1, 2]), here.reset([1, 2]))
-    there.start_episodes(ShippedPolicy(policy), SEEDS[:1], sample=False)
+    there.start_episodes(policy, SEEDS[:1], sample=False)
     assert set(there.timings()) >= {"world", "selection", "observe", "workers_wall", "policy"}
     with pytest.raises(RuntimeError, match="without start_episodes"):
         there.finish_episodes()
     # closing with episodes in flight neither hangs nor leaves a worker behind
     other = WorldVecEnv(CFG, V, 2, NamedSelector.of("epos"), workers=2)
-    other.start_episodes(ShippedPolicy(policy), SEEDS[:2], sample=True)
+    other.start_episodes(policy, SEEDS[:2], sample=True)
     procs = list(other._procs)
     other.close()
     assert all(not p.is_alive() and p.exitcode == 0 for p in procs)
 
 
-def test_the_shipped_policy_unpickles_as_the_numpy_policy_itself():
+def test_a_policy_pickles_as_its_arrays_and_unpickles_as_itself():
     import pickle
 
     actor, _ = networks(CFG.grid.cells * 3 + CFG.stations + 3)
     policy = export_policy(actor, {"note": "x"})
-    back = pickle.loads(pickle.dumps(ShippedPolicy(policy)))
+    back = pickle.loads(pickle.dumps(policy))
     assert isinstance(back, NumpyPolicy) and back.meta == policy.meta
     assert all(np.array_equal(back.arrays[k], v) and back.arrays[k].dtype == v.dtype for k, v in policy.arrays.items())
 
@@ -130,4 +130,4 @@ def test_only_an_env_with_workers_flies_episodes(envs):
     here, _ = envs
     assert not here.runs_episodes
     with pytest.raises(RuntimeError, match="worker processes"):
-        here.start_episodes(ShippedPolicy(export_policy(networks(here.obs_dim)[0])), SEEDS)
+        here.start_episodes(export_policy(networks(here.obs_dim)[0]), SEEDS)

@@ -17,18 +17,6 @@ from dorl_runtime.env.episodes import EpisodeResult, summarise, summarise_means
 from dorl_runtime.env.vecenv import TimeslotVecEnv, WorldVecEnv
 
 
-class ShippedPolicy:
-    """A policy on its way to worker processes (`WorldVecEnv.start_episodes`): it pickles as
-    `NumpyPolicy(arrays, meta)`, so a worker unpickles the very policy, rebuilt from its arrays,
-    without the float64 copies travelling too (they are half again as large as the arrays)."""
-
-    def __init__(self, policy: NumpyPolicy) -> None:
-        self.policy = policy
-
-    def __reduce__(self):
-        return (NumpyPolicy, (dict(self.policy.arrays), dict(self.policy.meta)))
-
-
 class PolicyEvaluator:
     """Flies a numpy policy greedily for episodes with seeds 0..n−1 of a (usually eval-split)
     `WorldVecEnv`; the same numbers `dorl evaluate --seeds n` prints for that policy."""
@@ -43,7 +31,7 @@ class PolicyEvaluator:
         for lo in range(0, self.episodes, self.env.num_envs):
             seeds = list(range(lo, min(lo + self.env.num_envs, self.episodes)))
             if self.env.runs_episodes:  # whole episodes in the workers: the same actions, row for row
-                self.env.start_episodes(ShippedPolicy(policy), seeds, sample=False)
+                self.env.start_episodes(policy, seeds, sample=False)
                 last = self.env.finish_episodes().infos[-1]
                 out.extend(info["episode"] for info in last)
                 continue

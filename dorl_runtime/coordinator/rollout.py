@@ -28,7 +28,6 @@ import numpy as np
 import torch
 
 from dorl_runtime.policy.numpy_policy import NumpyPolicy
-from dorl_runtime.coordinator.evaluators import ShippedPolicy
 from dorl_runtime.coordinator.policy import export_policy
 from dorl_runtime.env.streams import action_uniforms
 from dorl_runtime.env.vecenv import VecMultiAgentEnv
@@ -169,7 +168,7 @@ def start_collect(env: VecMultiAgentEnv, actor: torch.nn.Module, seeds: Sequence
     if not getattr(env, "runs_episodes", False):
         return None
     t0 = time.perf_counter()
-    env.start_episodes(ShippedPolicy(export_policy(actor)), list(seeds), sample, record_policy=not torch_actor)
+    env.start_episodes(export_policy(actor), list(seeds), sample, record_policy=not torch_actor)
     return PendingRollout(env, [int(s) for s in seeds], torch_actor, time.perf_counter() - t0)
 
 

@@ -115,6 +115,11 @@ class NumpyPolicy:
         # float32 to ~1e-6 and independent of BLAS summation order at that level.
         object.__setattr__(self, "_w", {k: np.asarray(v, dtype=np.float64) for k, v in self.arrays.items()})
 
+    def __reduce__(self):
+        # pickled (to the trainer's worker processes, `WorldVecEnv.start_episodes`) as its arrays
+        # and metadata: the float64 copies, half again as large, are rebuilt there, not sent
+        return (NumpyPolicy, (dict(self.arrays), dict(self.meta)))
+
     # -- shape of things -------------------------------------------------------------------
 
     @property
