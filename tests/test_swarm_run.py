@@ -220,8 +220,9 @@ def test_hostile_payloads_change_nothing(swarm, dataset):
     for r in (report, after):
         assert r.completed
         assert r.selected == [list(x) for x in ref["selected"]]
-    rejected = sum(report.rejected.values())
-    assert rejected > 0, report.rejected
+    # the flood spans both runs: a quick first run may end before any of it reaches an agent
+    rejected = sum(report.rejected.values()) + sum(after.rejected.values())
+    assert rejected > 0, (report.rejected, after.rejected)
     assert {"not-msgpack", "wrong-swarm"} <= set(report.rejected) | set(after.rejected)
     assert report.survivors == after.survivors == list(range(AGENTS))
 
