@@ -21,6 +21,7 @@ SWARM_MODULES = {
     "test_agent_process.py",  # its agent would be seen by test_swarm_fly's check that nothing started
     "test_flight_rejoin.py",
     "test_forkserver.py",  # forks agents, namespaces included: other tests count processes and namespaces
+    "test_learner_service.py",  # a learner (torch, both cores in bursts) beside a swarm starves its leases
     "test_swarm_cli.py",
     "test_swarm_deploy.py",
     "test_swarm_faults.py",
@@ -35,9 +36,6 @@ SWARM_MODULES = {
     "test_zenoh_auth.py",
 }
 SWARM_TESTS = {"test_examples.py::test_swarm_with_a_fault_plan"}
-# Not on the lane, though it starts real processes: test_learner_service.py (one learner and a
-# test's session behind a router: nothing there is on a lease, and every wait is bounded in tens
-# of seconds).
 # Modules whose module-scoped fixture costs seconds (a training run, a formed swarm, a trained
 # policy): every test of such a module goes to the same worker, so the fixture is made once.
 MODULE_GROUPS = {
