@@ -78,11 +78,19 @@ class PlanConfig(_Section):
 
 
 class RewardConfig(_Section):
-    """Weights of the overall objective alpha1·Eff + alpha2·Acc − alpha3·E (Eq. 7)."""
+    """The objective alpha1·Eff + alpha2·Acc − alpha3·E (Eq. 7): its weights, what sensing
+    collects, and how a drone's reward credits it."""
 
     alpha1: float = Field(1.0, ge=0, description="Weight of mission efficiency.")
     alpha2: float = Field(1.0, ge=0, description="Weight of sensing accuracy.")
     alpha3: float = Field(1.0, ge=0, description="Weight of energy cost.")
+    over_sensing: Literal["once", "count"] = Field(
+        "once",
+        description="What a cell-minute sensed by k drones collects (Eq. 2, env/metrics): 'once' "
+        "(default) = its vehicles once, v = min(p, 1)·V, since the drones 'collect the same data' "
+        "(the paper's appendix, mobility range), so Eff ≤ 1; 'count' = v = p·V literally, k times, "
+        "which pays drones for piling onto one cell (kept for the ablation; docs/world-model.md).",
+    )
     credit: Literal["shared", "difference"] = Field(
         "difference",
         description="How a drone's reward credits it (env/metrics.drone_rewards): 'shared' = the "

@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 from scipy.stats import mannwhitneyu
 
+from dorl_runtime.config import ScenarioConfig
+from dorl_runtime.experiments import runner
 from dorl_runtime.experiments.results import pvalues, summarise_rows
+from dorl_runtime.policy.numpy_policy import NumpyPolicy
 from dorl_runtime.experiments.studies import STUDIES
 from dorl_runtime.env.metrics import METRIC_NAMES
 from dorl_runtime.env.traffic.testbed import load_testbed
@@ -65,3 +68,11 @@ def test_quick_cells_study_builds_a_100_cell_testbed_trains_and_writes_everythin
     for f in ("cells.png", "cells-trajectories.png", "cells-battery.png", "cells-stations.png", "cells.md"):
         assert (out / f).stat().st_size > 0, f
     assert list(out.glob("training-do-rl-10x10-*.png"))
+    # the cached policy stands for this scenario and budget only: another one is trained afresh
+    cached = next((out / "policies").glob("do-rl-10x10-*")) / "policy.npz"
+    cfg = ScenarioConfig.model_validate(NumpyPolicy.load(cached).meta["env"]["scenario"])
+    assert runner._cached_differs(cached, cfg, 8) == ""
+    assert runner._cached_differs(cached, cfg, 9) == "8 episodes, not 9"
+    count = cfg.model_copy(update={"reward": cfg.reward.model_copy(update={"over_sensing": "count"})})
+    assert runner._cached_differs(cached, count, 8) == "trained on another scenario configuration"
+    assert runner._cached_differs(tmp_path / "none.npz", cfg, 8) == "none"

@@ -13,26 +13,59 @@ P = np.array([[1, 0], [2, 0]])
 V = np.array([[4.0, 1.0], [3.0, 0.0]])
 
 
-def test_efficiency_counts_oversensing():
-    # v = [[4,0],[6,0]]: Σv = 10, ΣV = 8
-    assert metrics.efficiency(P, V) == pytest.approx(10 / 8)
+def test_efficiency_counts_a_cell_minute_once_by_default():
+    # cell 1, minute 0 is sensed by 2 drones: its 3 vehicles are detected once, v = [[4,0],[3,0]]
+    assert metrics.efficiency(P, V) == pytest.approx(7 / 8)
     assert metrics.coverage(P, V) == pytest.approx(7 / 8)
+    assert metrics.efficiency(3 * np.ones_like(P), V) == pytest.approx(1.0)  # never above 1
+
+
+def test_efficiency_counts_oversensing_under_count():
+    # the literal reading: v = p·V = [[4,0],[6,0]], Σv = 10, ΣV = 8
+    assert metrics.efficiency(P, V, "count") == pytest.approx(10 / 8)
+    with pytest.raises(ValueError, match="over_sensing"):
+        metrics.efficiency(P, V, "twice")
 
 
 def test_accuracy_and_mismatch():
-    # v − V = [[0,-1],[3,0]] → Σ² = 10, N·S = 4
-    assert metrics.sensing_mismatch(P, V) == pytest.approx(math.sqrt(10 / 4))
-    assert metrics.accuracy(P, V) == pytest.approx(math.sqrt(4 / 10))
+    # once: v − V = [[0,-1],[0,0]] → Σ² = 1, N·S = 4
+    assert metrics.sensing_mismatch(P, V) == pytest.approx(math.sqrt(1 / 4))
+    assert metrics.accuracy(P, V) == pytest.approx(2.0)
+    # count: v − V = [[0,-1],[3,0]] → Σ² = 10
+    assert metrics.sensing_mismatch(P, V, "count") == pytest.approx(math.sqrt(10 / 4))
+    assert metrics.accuracy(P, V, "count") == pytest.approx(math.sqrt(4 / 10))
     assert metrics.accuracy(np.ones_like(P), V) == math.inf
+    assert metrics.accuracy(np.ones_like(P), V, "count") == math.inf
 
 
 def test_overall_and_rewards():
     w = RewardConfig()
+    assert w.over_sensing == "once"
     m = metrics.period_metrics(P, V, np.array([0.2, 0.4]), w)
-    assert m.overall == pytest.approx(10 / 8 + math.sqrt(0.4) - 0.3)
+    assert m.overall == pytest.approx(7 / 8 + 2.0 - 0.3)
+    assert (m.efficiency, m.mismatch) == pytest.approx((7 / 8, 0.5))
+    mc = metrics.period_metrics(P, V, np.array([0.2, 0.4]), RewardConfig(over_sensing="count"))
+    assert mc.overall == pytest.approx(10 / 8 + math.sqrt(0.4) - 0.3)
+    assert mc.coverage == m.coverage == pytest.approx(7 / 8)
     assert m.battery_left == pytest.approx(0.7)
-    r = metrics.drone_rewards(P, V, np.array([0.2, 0.4]), RewardConfig(alpha3=2.0, credit="shared"))
+    r = metrics.drone_rewards(P, V, np.array([0.2, 0.4]),
+                              RewardConfig(alpha3=2.0, credit="shared", over_sensing="count"))
     assert r == pytest.approx([10 / 8 + math.sqrt(0.4) - 0.4, 10 / 8 + math.sqrt(0.4) - 0.8])
+    r = metrics.drone_rewards(P, V, np.array([0.2, 0.4]), RewardConfig(alpha3=2.0, credit="shared"))
+    assert r == pytest.approx([7 / 8 + 2.0 - 0.4, 7 / 8 + 2.0 - 0.8])
+
+
+def test_difference_rewards_credit_no_one_for_a_shared_cell_minute():
+    # 2 cells × 1 slot: drones 0 and 1 both sense cell 0 (V = 3), cell 1 (V = 1) unseen
+    V2 = np.array([[3.0], [1.0]])
+    P2 = np.array([[2], [0]])
+    own = [np.array([0]), np.array([0])]
+    w = RewardConfig(alpha2=0.0, credit="difference")
+    # once: without either drone the other still sees cell 0, so neither adds anything
+    assert metrics.drone_rewards(P2, V2, np.array([0.1, 0.3]), w, own) == pytest.approx([-0.1, -0.3])
+    # count: each is paid for its own 3 vehicles, U·(3/4) = 1.5
+    wc = RewardConfig(alpha2=0.0, credit="difference", over_sensing="count")
+    assert metrics.drone_rewards(P2, V2, np.array([0.1, 0.3]), wc, own) == pytest.approx([1.4, 1.2])
 
 
 def test_difference_rewards_pay_each_drone_for_its_own_sensing():
@@ -47,7 +80,8 @@ def test_difference_rewards_pay_each_drone_for_its_own_sensing():
     assert r[0] == pytest.approx(2 * (team - (1 / 6 + math.sqrt(3 / 13))) - 0.5)
     assert r[1] == pytest.approx(2 * (team - (3 / 6 + math.sqrt(3 / 5))) - 0.5)
     assert r[0] > r[1]  # the drone on the busier cell earns more, at the same energy
-    # Eff is additive over drones: with α2 = 0 the rewards' mean is exactly the team's Eq. 7
+    # with no cell-minute shared, Eff is additive over drones: with α2 = 0 the rewards' mean is
+    # exactly the team's Eq. 7
     w0 = RewardConfig(alpha2=0.0, credit="difference")
     r0 = metrics.drone_rewards(P2, V2, np.array([0.2, 0.6]), w0, own)
     assert r0.mean() == pytest.approx(metrics.period_metrics(P2, V2, np.array([0.2, 0.6]), w0).overall)

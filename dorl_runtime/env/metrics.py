@@ -1,42 +1,56 @@
 """The §3.2 metrics of one period, as pure functions of the aggregated plan p and the values V.
 
-p[n, s] counts the drones sensing cell n in minute s; v = p·V is the collected value (Eq. 2),
-so a cell sensed by two drones counts twice — the paper's definition; `coverage` is the
-de-duplicated alternative.
+p[n, s] counts the drones sensing cell n in minute s. What they collect there (Eq. 2) depends on
+`over_sensing`: 'once' (the default) v = min(p, 1)·V, a cell-minute's vehicles are detected once
+however many drones see them, because simultaneous drones "collect the same data" (the paper's
+appendix, mobility range), so Eff ≤ 1; 'count' v = p·V, k drones collect k times, the literal
+reading, under which piling drones onto the busiest cell inflates Eff without bound. `coverage`
+is always the 'once' value.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import numpy as np
 
 from dorl_runtime.config import RewardConfig
 
+OverSensing = Literal["once", "count"]
 
-def efficiency(p: np.ndarray, V: np.ndarray) -> float:
+
+def collected(p: np.ndarray, V: np.ndarray, over_sensing: OverSensing = "once") -> np.ndarray:
+    """Eq. 2: v, what the drones collected at each cell-minute."""
+    if over_sensing == "once":
+        return np.minimum(p, 1) * V
+    if over_sensing == "count":
+        return p * V
+    raise ValueError(f"over_sensing must be 'once' or 'count', got {over_sensing!r}")
+
+
+def efficiency(p: np.ndarray, V: np.ndarray, over_sensing: OverSensing = "once") -> float:
     """Eq. 3: Σv / ΣV (0 when nothing is required)."""
     total = float(V.sum())
-    return float((p * V).sum()) / total if total > 0 else 0.0
+    return float(collected(p, V, over_sensing).sum()) / total if total > 0 else 0.0
 
 
-def sensing_mismatch(p: np.ndarray, V: np.ndarray) -> float:
+def sensing_mismatch(p: np.ndarray, V: np.ndarray, over_sensing: OverSensing = "once") -> float:
     """RMSE between collected and required values, sqrt(Σ(v − V)² / (N·S)) = 1/Acc."""
-    return float(np.sqrt(np.mean((p * V - V) ** 2.0)))
+    return float(np.sqrt(np.mean((collected(p, V, over_sensing) - V) ** 2.0)))
 
 
-def accuracy(p: np.ndarray, V: np.ndarray) -> float:
+def accuracy(p: np.ndarray, V: np.ndarray, over_sensing: OverSensing = "once") -> float:
     """Eq. 4: sqrt(N·S / Σ(v − V)²). A perfect match has no finite accuracy; it is reported
     as +inf rather than hidden behind an arbitrary cap."""
-    rmse = sensing_mismatch(p, V)
+    rmse = sensing_mismatch(p, V, over_sensing)
     return 1.0 / rmse if rmse > 0 else float("inf")
 
 
 def coverage(p: np.ndarray, V: np.ndarray) -> float:
-    """Σ min(p, 1)·V / ΣV: what was seen at least once."""
-    total = float(V.sum())
-    return float((np.minimum(p, 1) * V).sum()) / total if total > 0 else 0.0
+    """Σ min(p, 1)·V / ΣV: what was seen at least once (Eff under 'once')."""
+    return efficiency(p, V, "once")
 
 
 def overall(eff: float, acc: float, mean_energy: float, w: RewardConfig) -> float:
@@ -54,14 +68,16 @@ def drone_rewards(
     and Acc, each drone's own energy;
     'difference': r_u = U·[S(p) − S(p − p_u)] − α3·E_u with S = α1·Eff + α2·Acc, what the team's
     sensing gains from drone u's plan p_u (the difference reward), scaled so that the mean over
-    drones is the team's Eq. 7 when S is additive (Eff is, exactly).
+    drones is the team's Eq. 7 when S is additive (Eff is exactly, under 'count'; under 'once' a
+    cell-minute two drones share is credited to neither, since either alone would have seen it).
 
     `own[u]` are drone u's flat sensed indices n·S + s, one per entry of `energy`; needed for
     'difference'. `drones` is U (default: one per entry of `energy`): a drone process computes
     its own reward alone, from the swarm's aggregate and its own plan, nothing else.
     """
     energy = np.asarray(energy, dtype=np.float64)
-    eff, acc = efficiency(p, V), accuracy(p, V)
+    how = w.over_sensing
+    eff, acc = efficiency(p, V, how), accuracy(p, V, how)
     if w.credit == "shared":
         return w.alpha1 * eff + w.alpha2 * acc - w.alpha3 * energy
     if own is None or len(own) != energy.size:
@@ -74,7 +90,7 @@ def drone_rewards(
         without = flat.copy()
         np.subtract.at(without, np.asarray(idx, dtype=np.int64), 1)
         q = without.reshape(p.shape)
-        out[u] = team - (w.alpha1 * efficiency(q, V) + w.alpha2 * _finite(accuracy(q, V)))
+        out[u] = team - (w.alpha1 * efficiency(q, V, how) + w.alpha2 * _finite(accuracy(q, V, how)))
     return (energy.size if drones is None else drones) * out - w.alpha3 * energy
 
 
@@ -101,12 +117,13 @@ METRIC_NAMES = tuple(PeriodMetrics.__dataclass_fields__)
 
 def period_metrics(p: np.ndarray, V: np.ndarray, energy: np.ndarray, w: RewardConfig) -> PeriodMetrics:
     energy = np.asarray(energy, dtype=np.float64)
-    eff, acc = efficiency(p, V), accuracy(p, V)
+    how = w.over_sensing
+    eff, acc = efficiency(p, V, how), accuracy(p, V, how)
     mean_e = float(energy.mean()) if energy.size else 0.0
     return PeriodMetrics(
         efficiency=eff,
         accuracy=acc,
-        mismatch=sensing_mismatch(p, V),
+        mismatch=sensing_mismatch(p, V, how),
         energy=mean_e,
         overall=overall(eff, acc, mean_e, w),
         coverage=coverage(p, V),

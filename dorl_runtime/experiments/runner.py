@@ -127,8 +127,10 @@ def policy_for(method: str, cfg, values, st: Settings, cache: dict) -> tuple[Pat
         raise MethodError(why)
     n = st.train_episodes[method]
     run = st.out / "policies" / f"{method}-{cfg.grid.rows}x{cfg.grid.cols}-m{cfg.stations}-{Path(cfg.testbed).stem}"
-    if not (run / "policy.npz").exists():
-        log.warning("no shipped policy fits; training one here", method=method, why=why, episodes=n, out=str(run))
+    stale = _cached_differs(run / "policy.npz", cfg, n)
+    if stale:
+        log.warning("no shipped policy fits; training one here", method=method, why=why, episodes=n, out=str(run),
+                    cached=stale)
         train_policy(method, cfg, values, run, n, st.selector)
     cache[key] = (run / "policy.npz", f"trained here ({n} episodes; {why})")
     return cache[key]
@@ -141,6 +143,24 @@ def _fits(path: Path, method: str, cfg, values) -> bool:
     except PolicyFileError:
         return False
     return True
+
+
+def _cached_differs(path: Path, cfg, episodes: int) -> str:
+    """Why the policy cached at `path` cannot stand for one trained here on cfg for `episodes`
+    ('' when it can): a cache trained on another scenario (an earlier default, say) would
+    otherwise be evaluated as if it were this one's."""
+    if not path.exists():
+        return "none"
+    try:
+        meta = NumpyPolicy.load(path).meta
+    except PolicyFileError as err:
+        return f"unreadable ({err})"
+    if meta.get("training", {}).get("episodes") != episodes:
+        return f"{meta.get('training', {}).get('episodes')} episodes, not {episodes}"
+    want = cfg.model_copy(update={"split": "train"}).model_dump(mode="json", exclude_computed_fields=True)
+    if meta.get("env", {}).get("scenario") != want:
+        return "trained on another scenario configuration"
+    return ""
 
 
 def _episodes_of(path: Path) -> str:
