@@ -31,6 +31,7 @@ SWARM_MODULES = {
     "test_swarm_run.py",
     "test_swarm_train.py",
     "test_swarm_train_faults.py",
+    "test_swarm_views_heal.py",
     "test_swarm_sites.py",
     "test_world_service.py",
     "test_zenoh_auth.py",

@@ -49,6 +49,17 @@ class RunState:
     redone: int = 0  # iterations some survivor had started and now does again
     goal: np.ndarray | None = None  # the run's goal (the dataset's, or a flying drone's target)
     start_epoch: int = 0  # the epoch of the members it started with
+    # The view the core is in (the start view, then each resumed one); `view` runs ahead of it
+    # while a repair is agreed. A cut-off agent heals back towards it (view_agreement.py).
+    resumed_view: View | None = None
+    # Each member's liveliness incarnation when the run started: only that lifetime can be
+    # taken back into the run's views after its lease lapsed (a restarted process cannot).
+    incarnations: dict[int, int] = field(default_factory=dict)
+    healing: bool = False  # `view` is a view re-formed after this agent was cut off, not resumed yet
+    asked: dict[tuple[int, int], float] = field(default_factory=dict)  # (member, own epoch) → when asked
+    offers: dict[str, int] = field(default_factory=dict)  # view digest → answers that named it
+    plans: PlanSet | None = None  # what the run started with, to start it over (AgentRuntime.start_wider)
+    all_sparse: bool | None = None
 
     @property
     def fresh(self) -> bool:
@@ -74,8 +85,12 @@ class TreeRuns:
         )
         rt.meter.reset()
         rt.encoder.forget()
-        return RunState(run, config, members, View(run, epoch, members), core, rt.clock(), warm=warm, goal=goal,
-                        resumed_epoch=epoch, start_epoch=epoch)
+        view = View(run, epoch, members)
+        incarnations = {m: rt.membership.incarnation(str(m)) for m in members if m != rt.id}
+        incarnations[rt.id] = rt.incarnation
+        return RunState(run, config, members, view, core, rt.clock(), warm=warm, goal=goal,
+                        resumed_epoch=epoch, start_epoch=epoch, resumed_view=view, incarnations=incarnations,
+                        plans=plans, all_sparse=all_sparse)
 
     def begin(self, st: RunState) -> None:
         """Report the run as started and hand the core its Start (the runtime's state is `st`)."""

@@ -12,7 +12,9 @@ comparison mode, `AllToAll` (alltoall.py).
 Fencing. Every payload is an `Envelope` (run, view epoch, view digest). A message of another
 run, of an older epoch, or of the same epoch but another member set is dropped with a counted
 reason; one of a newer epoch or a run not yet started is held (bounded) until this agent gets
-there. The core fences once more on its own fields.
+there, and the sender of a newer view's message is asked which view that is, in case this agent
+never gets there on its own (view_agreement.py, "Healing"). The core fences once more on its own
+fields.
 
 Senders. A message counts as agent k's only when the key it came on names k as its writer (the
 router lets only agent k's user write there, agent/roles.py) and its envelope's incarnation is
@@ -50,7 +52,7 @@ from dorl_runtime.agent.envelope import (
     Envelope, EnvelopeRejected, Kind, open_envelope, pack_envelope, pack_map, unpack_map,
 )
 from dorl_runtime.agent.keys import Keys
-from dorl_runtime.agent.membership import Membership
+from dorl_runtime.agent.membership import Membership, digest
 from dorl_runtime.agent.meter import Meter
 from dorl_runtime.agent.runs import RunState, TreeRuns
 from dorl_runtime.agent.view_agreement import ViewAgreement
@@ -165,6 +167,8 @@ class AgentRuntime:
         st = self.state
         if st is not None and not st.finished and deleted and agent in st.view.members:
             self.agreement.on_departure(st)
+        elif st is not None and not st.finished and not deleted:
+            self.agreement.on_return(st, agent)  # a cut-off agent heals (view_agreement.py)
         if not deleted and any(env.sender == str(agent) for env in self._held):
             self.replay()  # that lifetime's held messages can be judged now
 
@@ -194,6 +198,10 @@ class AgentRuntime:
             self.runs.apply(st, st.core.handle(TimerFired(token[2], self.clock())))
         elif kind == "sync":
             self.agreement.on_sync_timer(st, token[2])
+        elif kind == "heal":
+            self.agreement.on_heal_timer(st)
+        elif kind == "ask":
+            self.agreement.ask(st, token[2], again=True)
 
     # --- dispatch -------------------------------------------------------------------------------
 
@@ -238,9 +246,14 @@ class AgentRuntime:
     def _deliver(self, st: RunState, key: str, env: Envelope) -> None:
         """An EPOS message of the current run: fenced on its view, then handed to the core."""
         if env.epoch < st.view.epoch:
+            if self.start_wider(st, env):
+                self._deliver(self.state, key, env)
+                return
             raise EnvelopeRejected("stale-epoch", f"epoch {env.epoch} < {st.view.epoch}")
         if env.epoch > st.resumed_epoch:
             self.hold(env)  # a newer view than this agent has resumed in
+            if env.epoch > st.view.epoch:  # ... and newer than the one it is agreeing on: ask which
+                self.agreement.ask(st, int(env.sender))
             return
         if env.view != st.view.digest:
             raise EnvelopeRejected("other-view", f"view {env.view} != {st.view.digest}")
@@ -338,6 +351,29 @@ class AgentRuntime:
                                          goal=goal if goal is not None else self.data.goal)
         self.runs.begin(self.state)
         self.replay()
+
+    def start_wider(self, st: RunState, env: Envelope) -> bool:
+        """Start run `st` over in the view of everyone alive now, when a member's message says it
+        runs in exactly that view while this agent started in a smaller one and has not moved:
+        its link had lapsed just before the run command, so it started short of peers that never
+        saw it go. No iteration can have completed without it, so nothing is lost; left alone, it
+        would refuse their messages as stale and they would wait on it until the run timed out.
+        The sender must be in this agent's own start view: an agent that was away when the others
+        started (thawed, healed) starts the run in a view of everyone, and that view must stay its
+        own until the next run."""
+        if not st.fresh or st.isolated or st.core is None or st.core.iteration > 0:
+            return False
+        members = self.run_members()
+        if (int(env.sender) not in st.view.members or not set(st.view.members) < set(members)
+                or env.epoch != self.epoch_of(members) or env.view != digest(members)):
+            return False
+        self.log.info("run started over in a wider view", run=st.run, members=len(members), was=len(st.view.members))
+        self.cancel_timers(run=st.run)
+        self.state = self.runs.new_state(st.run, st.config, members, all_sparse=st.all_sparse, warm=st.warm,
+                                         plans=st.plans, goal=st.goal)
+        self.runs.begin(self.state)
+        self.replay()
+        return True
 
     def run_members(self) -> tuple[int, ...]:
         """Who a run started now takes part with: the agents alive (and eligible), this one included."""
