@@ -3,6 +3,7 @@ p-values against scipy."""
 
 import csv
 import json
+import os
 
 import numpy as np
 import pytest
@@ -72,6 +73,8 @@ def test_quick_cells_study_builds_a_100_cell_testbed_trains_and_writes_everythin
     cached = next((out / "policies").glob("do-rl-10x10-*")) / "policy.npz"
     cfg = ScenarioConfig.model_validate(NumpyPolicy.load(cached).meta["env"]["scenario"])
     assert runner._cached_differs(cached, cfg, 8) == ""
+    relative = cfg.model_copy(update={"testbed": os.path.relpath(cfg.testbed)})  # `--out` spelt another way
+    assert relative.testbed != cfg.testbed and runner._cached_differs(cached, relative, 8) == ""
     assert runner._cached_differs(cached, cfg, 9) == "8 episodes, not 9"
     count = cfg.model_copy(update={"reward": cfg.reward.model_copy(update={"over_sensing": "count"})})
     assert runner._cached_differs(cached, count, 8) == "trained on another scenario configuration"

@@ -158,9 +158,17 @@ def _cached_differs(path: Path, cfg, episodes: int) -> str:
     if meta.get("training", {}).get("episodes") != episodes:
         return f"{meta.get('training', {}).get('episodes')} episodes, not {episodes}"
     want = cfg.model_copy(update={"split": "train"}).model_dump(mode="json", exclude_computed_fields=True)
-    if meta.get("env", {}).get("scenario") != want:
+    if _same_files(meta.get("env", {}).get("scenario")) != _same_files(want):
         return "trained on another scenario configuration"
     return ""
+
+
+def _same_files(scenario: Any) -> Any:
+    """The scenario with a testbed file named by its absolute path: `--out out/x` and `--out
+    /abs/out/x` name the same built testbed."""
+    if isinstance(scenario, dict) and str(scenario.get("testbed", "")).endswith(".npz"):
+        return {**scenario, "testbed": str(Path(scenario["testbed"]).resolve())}
+    return scenario
 
 
 def _episodes_of(path: Path) -> str:
