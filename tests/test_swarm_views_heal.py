@@ -118,15 +118,21 @@ def _finished_in_one_view(bus: Bus, members: set[int]) -> dict[int, dict]:
     return done
 
 
-@pytest.mark.starts_no_swarm
-def test_everyone_cut_off_at_once_heals_into_the_view_it_ran_in(small):
-    # GIVEN a run part-way, and the router stalled past the lease: every agent sees all the
-    # others leave (each isolated, epoch N-1 alone), then every token comes back
-    bus = Bus(small, N)
+def _everyone_cut_off_mid_run(dataset) -> Bus:
+    """A run part-way, then every agent's link lapsed (the router stalled past the lease)."""
+    bus = Bus(dataset, N)
     bus.run(CFG)
     bus.pump(limit=30)
     for a in bus.rts:
         bus.cut_off(a)
+    return bus
+
+
+@pytest.mark.starts_no_swarm
+def test_everyone_cut_off_at_once_heals_into_the_view_it_ran_in(small):
+    # GIVEN a run part-way, and the router stalled past the lease: every agent sees all the
+    # others leave (each isolated, epoch N-1 alone), then every token comes back
+    bus = _everyone_cut_off_mid_run(small)
     assert all(rt.state.isolated for rt in bus.rts.values())
     for a in bus.rts:
         for other in bus.rts:
@@ -166,11 +172,7 @@ def test_an_agent_cut_off_alone_while_the_others_never_saw_it_go_heals(small, vi
 def test_agents_that_heal_into_different_views_end_in_one(small):
     # GIVEN everyone cut off; agents 0 and 1 get every token back, agents 2, 3 and 4 all but
     # agent 1's before their heal wait runs out (so they re-form a view without it)
-    bus = Bus(small, N)
-    bus.run(CFG)
-    bus.pump(limit=30)
-    for a in bus.rts:
-        bus.cut_off(a)
+    bus = _everyone_cut_off_mid_run(small)
     for a in bus.rts:
         for other in bus.rts:
             if other != a and (a < 2 or other != 1):
@@ -194,11 +196,7 @@ def test_agents_that_heal_into_different_views_end_in_one(small):
 def test_agents_that_heal_apart_widen_when_the_late_token_comes(small):
     # GIVEN the same split, but agent 1's token reaches 2, 3 and 4 while their re-formed view
     # is still being agreed (agent 1 itself, fully healed, sends no SYNC for it)
-    bus = Bus(small, N)
-    bus.run(CFG)
-    bus.pump(limit=30)
-    for a in bus.rts:
-        bus.cut_off(a)
+    bus = _everyone_cut_off_mid_run(small)
     for a in (2, 3, 4):
         for other in bus.rts:
             if other not in (a, 1):
@@ -226,11 +224,7 @@ def test_agents_that_heal_apart_widen_when_the_late_token_comes(small):
 def test_a_restarted_member_is_not_taken_back_into_the_run(small):
     # GIVEN everyone cut off, and agent 2 restarted meanwhile: its token comes back with a new
     # incarnation (its old process, with its share of the run, is gone)
-    bus = Bus(small, N)
-    bus.run(CFG)
-    bus.pump(limit=30)
-    for a in bus.rts:
-        bus.cut_off(a)
+    bus = _everyone_cut_off_mid_run(small)
     bus.dead.add(2)
     bus.alive(2, everyone=True, gone=True)
     for a in bus.rts:
