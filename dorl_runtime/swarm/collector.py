@@ -9,7 +9,10 @@ the survivors' `detect` and `resume` reports time each fault's detection and rep
 Nothing here blocks the loop: the wire-byte meter is read on a worker thread every
 `METER_POLL_S`, so an `iteration` report is handled — and its fault applied — as it arrives.
 A run whose members fall to half or fewer (every one still running has said it is `isolated`,
-the rest are gone) ends at once as "lost majority", with the iterations it reached.
+the rest are gone) ends at once as "lost majority", with the iterations it reached. When every
+member is isolated but none is gone, their links may just have lapsed together (a stalled
+router), and they heal once the others are back (agent/view_agreement.py): the verdict then waits
+`LAPSE_GRACE_S` for a `healed` report, and a member that healed is no longer isolated.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import time
 from collections.abc import Callable
 
 from dorl_runtime.agent.commands import RunCommand
+from dorl_runtime.agent.view_agreement import HEAL_WAIT_S
 from dorl_runtime.logs import get_logger
 from dorl_runtime.swarm.fault_injector import FaultInjector
 from dorl_runtime.swarm.observer import SwarmObserver, next_within
@@ -28,6 +32,9 @@ from dorl_runtime.swarm.wirebytes import LinkMeter, TcpMeter
 
 log = get_logger("dorl.swarm")
 RESEND_S = 1.0
+# How long a run every member left as isolated, none of them gone, waits for one to heal: the
+# agents' own wait for late reconnections, and a little for the report to travel.
+LAPSE_GRACE_S = HEAL_WAIT_S + 2.0
 METER_POLL_S = 0.5  # a socket that lives shorter than this between polls is not counted
 
 
@@ -49,6 +56,7 @@ class RunCollector:
         self.start_views: dict[int, int] = {}  # agent → members in the view it started with
         self.stop_reason = ""
         self.alive: Callable[[], list[int]] | None = None  # processes alive now (local swarms)
+        self.lapse_since: float | None = None  # since when every member is isolated, none gone
 
     async def collect(self, report: RunReport) -> None:
         """Run to completion or timeout; fills `report` (all but the wire bytes and the fault-free cost)."""
@@ -129,13 +137,19 @@ class RunCollector:
                 self._on_event(ev)
 
     def _lost_majority(self) -> bool:
-        """Every member still running said `isolated`, or half or more are gone."""
-        if not self.isolated:
-            return False
+        """Every member still running said `isolated`, or half or more are gone (and, when none
+        is gone, for `LAPSE_GRACE_S` with no one healed)."""
         alive = set(self.alive()) if self.alive is not None else set(self.members)
         running = set(self.members) & alive
-        if not running <= self.isolated | set(self.done):
+        if not self.isolated or not running <= self.isolated | set(self.done):
+            self.lapse_since = None
             return False
+        if running == set(self.members):  # nobody gone: a lapse they may all heal from
+            now = time.monotonic()
+            if self.lapse_since is None:
+                self.lapse_since = now
+            if now - self.lapse_since < LAPSE_GRACE_S:
+                return False
         left = len(running - self.isolated)
         self.stop_reason = (f"lost majority: {left} of {len(self.members)} members left "
                             f"(isolated {sorted(self.isolated)}, gone {sorted(set(self.members) - alive)})")
@@ -150,6 +164,8 @@ class RunCollector:
                 self.start_views[ev["agent"]] = ev["members"]
         elif kind == "isolated":
             self.isolated.add(ev["agent"])
+        elif kind == "healed":
+            self.isolated.discard(ev["agent"])
         elif kind == "refused":
             self.refused[ev["agent"]] = f"{ev.get('reason')} ({str(ev.get('detail', ''))[:60]})"
         elif kind == "iteration":
