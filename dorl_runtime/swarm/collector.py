@@ -139,9 +139,12 @@ class RunCollector:
     def _lost_majority(self) -> bool:
         """Every member still running said `isolated`, or half or more are gone (and, when none
         is gone, for `LAPSE_GRACE_S` with no one healed)."""
+        if not self.isolated:  # the common case, checked on every report: no process listing
+            self.lapse_since = None
+            return False
         alive = set(self.alive()) if self.alive is not None else set(self.members)
         running = set(self.members) & alive
-        if not self.isolated or not running <= self.isolated | set(self.done):
+        if not running <= self.isolated | set(self.done):
             self.lapse_since = None
             return False
         if running == set(self.members):  # nobody gone: a lapse they may all heal from
