@@ -197,10 +197,13 @@ def test_replays_of_an_earlier_lifetime_are_refused(swarm, reference):
         done = threading.Event()
 
         def replay_until_done():
-            # again and again while the run lasts: a run's report counts what was refused during it
+            # again and again while the run lasts: a run's report counts what was refused during it.
+            # A pass every 20 ms, not a tight loop: a flood from a thread of this process starved a
+            # drone past its lease on 2 loaded cores (that is the byte budgets' test, not this one)
             while not done.is_set():
                 for key, payload in replays:
                     replayer.put(key, payload)
+                done.wait(0.02)
 
         t = threading.Thread(target=replay_until_done, daemon=True)
         t.start()

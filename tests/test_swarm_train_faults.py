@@ -456,3 +456,46 @@ def test_the_learner_puts_its_newest_weights_again_when_nothing_comes_in_after_a
         assert weights_puts() == 3
     finally:
         trainer.close()
+
+
+@pytest.mark.starts_no_swarm
+def test_a_done_learner_owes_a_report_as_soon_as_late_transitions_come_in(tmp_path):
+    from test_learner_service import CFG, KEYS, LEARN, transition_payload, V
+
+    from dorl_runtime.agent.envelope import open_envelope, unpack_map
+    from dorl_runtime.agent.learning_protocol import Transition
+    from dorl_runtime.learner.service import LearnerService, build_learner_trainer
+    from dorl_runtime.methods.selectors import NamedSelector
+
+    trainer = build_learner_trainer(CFG, LEARN.model_copy(update={"eval_interval": 0, "episodes": 2}), V,
+                                    NamedSelector.of("epos"), tmp_path, tensorboard=False)
+    reports: list[dict] = []
+    svc = LearnerService(trainer, KEYS, 1, lambda k, p: reports.append(unpack_map(open_envelope(p, "ltest").body, {}))
+                         if k == KEYS.learn_report else None, mode="sync")
+    D = trainer.env.obs_dim
+
+    def send(e: int, t: int, u: int) -> None:
+        svc.on_transition(*transition_payload(Transition(e, 5 + e, t, u, 0, np.zeros(D, dtype=np.float32), 1, 0.0,
+                                                         t == 1)), now=0.0)
+
+    try:
+        svc.start()
+        for e in range(2):
+            for t in range(2):
+                for u in range(3):
+                    send(e, t, u)
+        assert not svc.owes_report, "not done yet: the counts go out on the tick"
+        svc.published(svc.learn(svc.ready_batch(0.0)))
+        assert svc.done and not svc.owes_report, "the last update's report carried every count"
+        # WHEN a transition of an episode flown past the end comes in
+        send(2, 0, 1)
+        # THEN a report is owed, and flushing it sends the count once
+        assert svc.owes_report
+        n = len(reports)
+        svc.flush_received()
+        assert len(reports) == n + 1 and [2, 1] in reports[-1]["received"]
+        assert not svc.owes_report
+        svc.flush_received()
+        assert len(reports) == n + 1, "nothing new: nothing sent"
+    finally:
+        trainer.close()

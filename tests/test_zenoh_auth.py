@@ -89,6 +89,18 @@ def test_config_keys_are_zenoh_keys():
         Credentials("a:b", "c")
 
 
+@pytest.mark.starts_no_swarm
+def test_a_lone_router_does_not_wait_out_scouting_but_a_joining_one_does():
+    # multicast scouting is off, so a lone router's open has nothing to wait 500 ms for; a router
+    # with --connect keeps Zenoh's default wait, time to join the routers it names
+    lone = build_config(ZenohOptions(mode="router", listen=("tcp/127.0.0.1:0",)))
+    joining = build_config(ZenohOptions(mode="router", listen=("tcp/127.0.0.1:0",), connect=("tcp/127.0.0.1:1",)))
+    client = build_config(ZenohOptions(mode="client", connect=("tcp/127.0.0.1:1",)))
+    assert lone.get_json("scouting/delay") == "0"
+    assert joining.get_json("scouting/delay") == client.get_json("scouting/delay") == "null"
+    assert lone.get_json("scouting/multicast/enabled") == "false"
+
+
 def _make_certs(folder) -> tuple[str, str, str]:
     """A throw-away CA and a router certificate for 127.0.0.1, made with openssl."""
     def ossl(*args):

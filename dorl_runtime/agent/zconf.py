@@ -117,6 +117,11 @@ def build_config(opts: ZenohOptions):
     # Joining is explicit (a router endpoint); no multicast discovery, no mesh-building gossip.
     _put(conf, "scouting/multicast/enabled", False)
     _put(conf, "scouting/gossip/enabled", opts.mode == "router")
+    # A router's open otherwise waits out scouting/delay (500 ms) for sessions to scout, and
+    # none can come with multicast off: every swarm's start paid it. A router joining others
+    # (--connect) keeps the wait, so that it says it is ready once it has had time to join them.
+    if opts.mode == "router" and not opts.connect:
+        _put(conf, "scouting/delay", 0)
     _put(conf, "transport/link/tx/lease", int(opts.lease_ms))
     # No shared memory between processes of one machine: Zenoh 1.x otherwise hands messages over
     # 3 KB to local peers through /dev/shm, and those bytes never cross the links whose traffic

@@ -38,7 +38,8 @@ last one, carries `received`: [[episode, transitions received], ...] for the new
 The orchestrator compares it with what the drones say they sent: the difference is what was lost
 on the way or with a killed learner's buffer (the learner cannot count what it never saw). Once
 the run is done it reports on every tick, so the orchestrator can settle that difference on a
-report made after the last transition could have come. After an update, if no transition comes
+report made after the last transition could have come, and `DONE_REPORT_S` after transitions
+come in, so that it need not wait for a tick when they all came. After an update, if no transition comes
 in for `REPUBLISH_TICKS` ticks, it puts its newest weights (and a report) again: a sync swarm
 waits for them, and the first put may have been lost on a cut or lossy link; drones ignore a
 version they hold.
@@ -82,6 +83,9 @@ from dorl_runtime.logs import get_logger
 
 _STOP = object()
 TICK_S = 1.0  # how often open episodes are checked for their close timeout
+# once the run is done, how soon after a transition comes in its count goes out: the
+# orchestrator settles what was lost on it, and waits for nothing else before it stops
+DONE_REPORT_S = 0.02
 INBOX_BYTES = 16 << 20  # samples waiting for the loop (~20 000 transitions of the default map)
 SWARM_SELECTOR = "epos"  # a swarm's drones choose their plans by EPOS over their tree
 RECEIVED_WINDOW = 256  # episodes whose received counts each report carries (an episode lasts > TICK_S)
@@ -268,6 +272,16 @@ class LearnerService:
             self.report({"ev": "weights", "episodes": [], "acted_with": [], "seconds": 0.0,
                          "republished": self.republished})
 
+    @property
+    def owes_report(self) -> bool:
+        """Done, and transitions came in since the last report: `flush_received` is due soon."""
+        return self.done and not self._received_reported
+
+    def flush_received(self) -> None:
+        """The received counts out, if any came in since the last report."""
+        if not self._received_reported:
+            self.report({"ev": "received"})
+
     def on_world_report(self, payload: bytes, now: float | None = None) -> None:
         """A sample on world/report: the ground truth of an episode the swarm flew."""
         try:
@@ -449,6 +463,7 @@ async def run_learner(opts: LearnerOptions) -> int:
 async def _serve(service: LearnerService, keys: Keys, queue: asyncio.Queue, inbox: ByteBudget, loop, log) -> None:
     running: asyncio.Future | None = None
     tick = loop.call_later(TICK_S, queue.put_nowait, ("tick", "", b""))
+    soon: asyncio.TimerHandle | None = None  # a done run's received counts, DONE_REPORT_S after they change
     try:
         while True:
             item = await queue.get()
@@ -468,10 +483,15 @@ async def _serve(service: LearnerService, keys: Keys, queue: asyncio.Queue, inbo
                 elif kind == "tick":
                     tick = loop.call_later(TICK_S, queue.put_nowait, ("tick", "", b""))
                     service.on_tick()
+                elif kind == "soon":
+                    soon = None
+                    service.flush_received()
                 elif kind == "updated":
                     running = None
                     service.busy = False
                     service.published(item[2].result())
+                if soon is None and service.owes_report:  # coalesced: one report for a burst
+                    soon = loop.call_later(DONE_REPORT_S, queue.put_nowait, ("soon", "", b""))
                 batch = service.ready_batch(time.monotonic())
                 if batch is not None:
                     service.busy = True
@@ -482,6 +502,8 @@ async def _serve(service: LearnerService, keys: Keys, queue: asyncio.Queue, inbo
                 log.exception("internal error while handling an item", kind=kind)
     finally:
         tick.cancel()
+        if soon is not None:
+            soon.cancel()
         if running is not None:  # let the update finish: it holds the trainer mid-step
             service.trainer.request_stop()
             try:

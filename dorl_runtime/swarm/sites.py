@@ -50,6 +50,7 @@ import secrets
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -136,8 +137,9 @@ class TwoSites:
         self.spawn_world(self.spec.world_args)
         self.spawn_drones()
 
-    async def start_routers(self) -> None:
-        """The namespaces, the site link (delayed) and both routers, up and joined."""
+    async def start_routers(self, on_up: Callable[[], None] | None = None) -> None:
+        """The namespaces, the site link (delayed) and both routers, up and joined; `on_up` runs
+        once both serve, before the wait for the fork server."""
         spec = self.spec
         # before any Zenoh session of ours; its imports run while the namespaces and routers start
         self.children.start_forkserver(self._env(None), spec.ready_timeout_s)
@@ -165,6 +167,8 @@ class TwoSites:
         await self._router("router-b", self.site_b, ["--listen", f"tcp/0.0.0.0:{port}", "--connect", upstream,
                                                      "--trust-interface", self.link.if_b],
                            everyone, f"{roles.ROUTER_PREFIX}b")
+        if on_up is not None:
+            on_up()
         await asyncio.to_thread(self.children.wait_forkserver)  # the drones come next
 
     def spawn_world(self, args: list[str]) -> Child:
@@ -265,8 +269,8 @@ class TrainingSites(TwoSites):
     def router_socket(self) -> str:
         return self.trigger_endpoint
 
-    async def start_router(self) -> None:
-        await self.start_routers()
+    async def start_router(self, on_up: Callable[[], None] | None = None) -> None:
+        await self.start_routers(on_up)
 
     def spawn_agents(self) -> None:
         self.spawn_drones()

@@ -458,15 +458,23 @@ async def swarm_train(spec: TrainSpec, processes: TrainingProcesses | None = Non
     run = _Run()
     faults: FlyFaultInjector | None = None
     learner_proc: LearnerProcess | None = None
-    try:
-        await processes.start_router()
+    t0 = 0.0
+
+    def on_router_up() -> None:
+        # The world and the learner start as soon as the router serves: the learner's torch import
+        # (≈ 2 s) and the world's run beside the fork server's imports, not after them. The
+        # tracker listens before the learner exists, so no report of it can be missed.
+        nonlocal tracker, learner_proc, t0
         observer.open(processes.router_socket, processes.credentials_for(roles.ORCHESTRATOR), sw.lease_ms)
         tracker = LearningTracker(observer, keys)
         learner_proc = LearnerProcess(processes, tracker, spec)
-        faults = FlyFaultInjector(processes, plan, world, learner_proc) if plan is not None else None
         t0 = time.monotonic()
         world.spawn()
         learner_proc.spawn()
+
+    try:
+        await processes.start_router(on_up=on_router_up)
+        faults = FlyFaultInjector(processes, plan, world, learner_proc) if plan is not None else None
         # the learner first: a learning drone fetches its weights as it starts
         await tracker.wait(lambda: tracker.learner is not None, "the learner did not come up", sw.ready_timeout_s,
                            processes.exited)
