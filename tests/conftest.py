@@ -69,6 +69,34 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.xdist_group(group))
 
 
+# Under pytest-xdist the swarm lane is the suite's critical path (its tests wait on leases and
+# fault plans timed in seconds), and the rest only needs the CPU the lane leaves. So the worker
+# lowers its own priority while it runs a test off the lane, and the processes such a test starts
+# inherit it: on shared cores the lane's drones are not starved (a lease missed is a flaky test)
+# and its tests take the time they take alone. Going back to 0 needs root (CAP_SYS_NICE), which
+# the namespace tests need anyway; without it a worker stays niced, as both workers then are.
+OFF_LANE_NICE = int(os.environ.get("DORL_TEST_OFF_LANE_NICE", "10"))  # 0: every test at the same priority
+
+
+def _xdist_group(item: pytest.Item) -> str | None:
+    marker = item.get_closest_marker("xdist_group")
+    if marker is None:
+        return None
+    return marker.args[0] if marker.args else marker.kwargs.get("name")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return
+    want = 0 if _xdist_group(item) == SWARM_GROUP else OFF_LANE_NICE
+    try:
+        if os.getpriority(os.PRIO_PROCESS, 0) != want:
+            os.setpriority(os.PRIO_PROCESS, 0, want)
+    except OSError:  # not allowed to raise our priority again: stay where we are
+        pass
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _work_in_a_temporary_folder(tmp_path_factory: pytest.TempPathFactory):
     """Run every test, and every command it starts, from a temporary folder: whatever writes to a

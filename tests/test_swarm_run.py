@@ -184,20 +184,26 @@ def _hostile_payloads(sw, rng: random.Random, n: int):
 
 def test_hostile_payloads_change_nothing(swarm, dataset):
     sw, loop = swarm
-    # GIVEN a flood of hostile payloads on every key the agents listen to, during a run
+    # GIVEN a flood of hostile payloads on every key the agents listen to, during runs
     rng = random.Random(7)
     payloads = list(_hostile_payloads(sw, rng, 4000))
     opts = ZenohOptions(mode="client", connect=(f"unixsock-stream/{sw.socket_path}",),
                         credentials=sw.processes.credentials_for("agent-3"))
+    want = {"not-msgpack", "wrong-swarm"}
     with open_session(opts) as s:
         # malformed liveliness tokens under the swarm's prefix: not agents, never members
         bad_tokens = [s.liveliness().declare_token(f"{sw.keys.prefix}/alive/{k}") for k in ("zz/1", "4/x", "-/-")]
-        go = threading.Event()
+        go, stop = threading.Event(), threading.Event()
 
         def flood():
+            # pass after pass until told to stop: a run counts what its agents refused while it ran,
+            # and a quick run may end before a single pass reaches them
             go.wait(10)
-            for key, payload in payloads:
-                s.put(key, payload)
+            while not stop.is_set():
+                for key, payload in payloads:
+                    if stop.is_set():
+                        return
+                    s.put(key, payload)
 
         t = threading.Thread(target=flood, daemon=True)
         t.start()
@@ -208,23 +214,25 @@ def test_hostile_payloads_change_nothing(swarm, dataset):
             return await task
 
         try:
-            report = loop.run_until_complete(run_while_flooding())
+            runs = [loop.run_until_complete(run_while_flooding())]
+            # more runs under the flood until the agents refused both kinds (bounded)
+            while not want <= {r for run in runs for r in run.rejected} and len(runs) < 40:
+                runs.append(loop.run_until_complete(sw.run()))
         finally:
+            stop.set()
             t.join(30)
-        # flood whatever is left after the run too: agents must survive it idle
+        # and a run once the flood is over: agents that survived it run as before
         after = loop.run_until_complete(sw.run())
         for tok in bad_tokens:
             tok.undeclare()
-    # THEN the run finished with the right selections, and agents counted what they refused
+    # THEN every run finished with the right selections, and agents counted what they refused
     ref = _reference(dataset)
-    for r in (report, after):
+    for r in (*runs, after):
         assert r.completed
         assert r.selected == [list(x) for x in ref["selected"]]
-    # the flood spans both runs: a quick first run may end before any of it reaches an agent
-    rejected = sum(report.rejected.values()) + sum(after.rejected.values())
-    assert rejected > 0, (report.rejected, after.rejected)
-    assert {"not-msgpack", "wrong-swarm"} <= set(report.rejected) | set(after.rejected)
-    assert report.survivors == after.survivors == list(range(AGENTS))
+    rejected = {reason for run in runs for reason in run.rejected}
+    assert want <= rejected, [run.rejected for run in runs]
+    assert all(r.survivors == list(range(AGENTS)) for r in (*runs, after))
 
 
 def test_a_run_every_agent_refuses_as_stale_ends_at_once_and_says_why(swarm, dataset):

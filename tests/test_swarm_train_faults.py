@@ -485,7 +485,18 @@ def test_a_done_learner_owes_a_report_as_soon_as_late_transitions_come_in(tmp_pa
                 for u in range(3):
                     send(e, t, u)
         assert not svc.owes_report, "not done yet: the counts go out on the tick"
-        svc.published(svc.learn(svc.ready_batch(0.0)))
+        # the last update, on its thread (the driver marks it busy): the trainer's counters move
+        # on before the weights go out, and a report made meanwhile still says version 0, episode 0
+        batch = svc.ready_batch(0.0)
+        svc.busy = True
+        update = svc.learn(batch)
+        send(2, 0, 0)
+        assert svc.done and not svc.owes_report, "no late counts while the update runs"
+        svc.on_tick()
+        assert (reports[-1]["version"], reports[-1]["episode"]) == (0, 0), reports[-1]
+        svc.busy = False
+        svc.published(update)
+        assert (reports[-1]["ev"], reports[-2]["version"], reports[-2]["episode"]) == ("done", 1, 2)
         assert svc.done and not svc.owes_report, "the last update's report carried every count"
         # WHEN a transition of an episode flown past the end comes in
         send(2, 0, 1)
@@ -493,7 +504,7 @@ def test_a_done_learner_owes_a_report_as_soon_as_late_transitions_come_in(tmp_pa
         assert svc.owes_report
         n = len(reports)
         svc.flush_received()
-        assert len(reports) == n + 1 and [2, 1] in reports[-1]["received"]
+        assert len(reports) == n + 1 and [2, 2] in reports[-1]["received"]
         assert not svc.owes_report
         svc.flush_received()
         assert len(reports) == n + 1, "nothing new: nothing sent"

@@ -177,6 +177,10 @@ class LearnerService:
     latest: bytes = b""  # the newest weights envelope (learn/latest's answer)
     busy: bool = False  # an update is running on its thread
     assemble_s: float = 0.0  # seconds taking transitions in (on the loop) since the last update's report
+    # (version, episode) as last published: what reports say. The trainer's own counters move on the
+    # update's thread before its weights go out, and a report made meanwhile (a tick, late counts)
+    # must not tell the orchestrator of a version nobody can fetch yet, nor end its sync wait early.
+    _shown: tuple[int, int] = (0, 0)
     _start: float = field(default_factory=time.perf_counter)
 
     def __post_init__(self) -> None:
@@ -207,6 +211,7 @@ class LearnerService:
         self.trainer.begin()
         if self.checkpoint_every_update and self.trainer.update_index == 0:
             self.trainer.save_checkpoint()  # a restart before the first update resumes, not starts over
+        self._shown = (self.version, self.trainer.episode)
         self._publish(self._weights_payload())
         self.report({"ev": "weights", "episodes": [], "acted_with": [], "seconds": 0.0})
         if self.done:
@@ -275,7 +280,7 @@ class LearnerService:
     @property
     def owes_report(self) -> bool:
         """Done, and transitions came in since the last report: `flush_received` is due soon."""
-        return self.done and not self._received_reported
+        return self.done and not self.busy and not self._received_reported
 
     def flush_received(self) -> None:
         """The received counts out, if any came in since the last report."""
@@ -343,6 +348,7 @@ class LearnerService:
     def published(self, update: Update) -> None:
         """After an update: its weights out, the buffer told the newest version, the report."""
         t0 = time.perf_counter()
+        self._shown = (update.version, update.episode)
         self._publish(update.payload)
         self._quiet_ticks = 0
         timing = {**update.timing, "publish_s": time.perf_counter() - t0, "assemble_s": self.assemble_s}
@@ -384,10 +390,11 @@ class LearnerService:
 
     def report(self, body: dict[str, Any]) -> None:
         recent = sorted(self.received.items())[-RECEIVED_WINDOW:]
-        body = {**body, "version": self.version, "episode": self.trainer.episode,
-                "updates": self.trainer.update_index, **self.counts(), "received": [list(r) for r in recent]}
+        version, episode = self._shown
+        body = {**body, "version": version, "episode": episode, "updates": version,
+                **self.counts(), "received": [list(r) for r in recent]}
         self._received_reported = True
-        env = Envelope(self.keys.swarm, Kind.REPORT, LEARNER_SENDER, self.incarnation, self.version, 0, "", -1,
+        env = Envelope(self.keys.swarm, Kind.REPORT, LEARNER_SENDER, self.incarnation, version, 0, "", -1,
                        pack_map(body))
         self.put(self.keys.learn_report, env.encode())
 
