@@ -69,8 +69,9 @@ def test_a_greedy_drone_killed_mid_episode_the_survivors_fly_on_and_it_is_back_f
 
 def test_a_drone_killed_mid_episode_is_restarted_and_taken_back_at_a_period(tmp_path):
     # GIVEN drone 2 killed as period 1 of episode 0 begins and restarted at once, and the world
-    # frozen for 8 s from period 2 (inside a 10 s lease: nobody sees it gone, the period just
-    # waits), so that the new process is up well before the episode ends
+    # frozen for 4 s from period 2 (inside a 10 s lease: nobody sees it gone, the period just
+    # waits), so that the new process is up well before the episode ends (a forked drone is up
+    # in well under a second)
     report = fly(tmp_path, """
         [[fault]]
         action = "kill"
@@ -84,7 +85,7 @@ def test_a_drone_killed_mid_episode_is_restarted_and_taken_back_at_a_period(tmp_
         episode = 0
         at_period = 2
         agents = ["world"]
-        duration_s = 8.0
+        duration_s = 4.0
     """, "epos", 2, 6, "--lease-ms", "10000")
     kill, freeze = report["faults"]
     assert kill["applied"] and freeze["applied"] and "takes it back at a period" in kill["note"]
