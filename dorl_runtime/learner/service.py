@@ -39,8 +39,8 @@ The orchestrator compares it with what the drones say they sent: the difference 
 on the way or with a killed learner's buffer (the learner cannot count what it never saw). Once
 the run is done it reports on every tick, so the orchestrator can settle that difference on a
 report made after the last transition could have come, and `DONE_REPORT_S` after transitions
-come in, so that it need not wait for a tick when they all came. After an update, if no transition comes
-in for `REPUBLISH_TICKS` ticks, it puts its newest weights (and a report) again: a sync swarm
+come in, so that it need not wait for a tick when they all came. After an update, if no
+transition comes in for `REPUBLISH_TICKS` ticks, it puts its newest weights (and a report) again: a sync swarm
 waits for them, and the first put may have been lost on a cut or lossy link; drones ignore a
 version they hold.
 
