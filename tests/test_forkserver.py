@@ -214,3 +214,34 @@ def test_forked_into_its_network_namespace(tmp_path):
         assert os.stat("/proc/self/ns/net").st_ino != mine.st_ino
         kids.stop_all()  # before the namespaces go
         assert a.proc.returncode is not None
+
+
+@pytest.mark.starts_no_swarm
+def test_what_the_fork_server_runs():
+    from dorl_runtime.swarm.forkserver import forkable
+
+    assert forkable(agent_command("--id", "0"))
+    assert forkable(dorl_command("world", "--swarm", "x"))
+    assert not forkable(dorl_command("learner", "--swarm", "x")), "the learner imports torch: spawned"
+    assert not forkable(dorl_command("router")) and not forkable(dorl_command())
+    assert not forkable(["python3", "-c", "pass"])
+
+
+def test_a_flying_swarms_world_is_forked_and_flies_as_a_spawned_one(tmp_path):
+    import json
+    import sys
+
+    def fly(logs: Path, fork: str) -> dict:
+        logs.mkdir()
+        proc = subprocess.run([sys.executable, "-m", "dorl_runtime", "swarm", "fly", "--agents", "2", "--method",
+                               "greedy", "--periods", "1", "--seeds", "1", "--log-dir", str(logs), "--json"],
+                              capture_output=True, text=True, timeout=120, env={**os.environ, "DORL_FORKSERVER": fork})
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)
+
+    # GIVEN a swarm flown with the fork server, and the same with every process spawned
+    forked, spawned = fly(tmp_path / "forked", "1"), fly(tmp_path / "spawned", "0")
+    # THEN the first one's world came from the server, and both flew the same episode
+    assert "forked world pid" in _log(tmp_path / "forked" / "forkserver.log")
+    assert "world up" in _log(tmp_path / "forked" / "world.log") and "world up" in _log(tmp_path / "spawned" / "world.log")
+    assert forked["metrics"] == spawned["metrics"]

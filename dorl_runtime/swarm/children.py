@@ -25,7 +25,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from dorl_runtime.swarm.forkserver import ForkedProcess, ForkServer, ForkServerError, SpawnRequest, agent_argv_prefix
+from dorl_runtime.swarm.forkserver import ForkedProcess, ForkServer, ForkServerError, SpawnRequest, agent_argv_prefix, forkable
 
 _PR_SET_PDEATHSIG = 1
 FORKSERVER_ENV = "DORL_FORKSERVER"  # "0": every agent by fork + exec, as before the fork server
@@ -139,8 +139,7 @@ class Children:
     def _forks(self, specs: Sequence[tuple[str, Sequence[str], dict | None, str | None]]) -> list[ForkedProcess | None]:
         """Each (name, argv, env, netns) forked by the fork server; None where it cannot be (the
         caller spawns that one instead)."""
-        prefix = agent_argv_prefix()
-        if self.forkserver is None or not any(list(argv[:3]) == prefix for _, argv, _, _ in specs):
+        if self.forkserver is None or not any(forkable(argv) for _, argv, _, _ in specs):
             return [None] * len(specs)
         if not self.wait_forkserver():
             return [None] * len(specs)

@@ -85,8 +85,12 @@ async def swarm_fly(spec: FlySpec) -> dict[str, Any]:
                          os.path.join(os.path.dirname(processes.socket_path), "world-state.json"), sw.ready_timeout_s)
     faults = FlyFaultInjector(processes, plan, world, take_back=spec.method != "greedy") if plan is not None else None
     try:
-        # the world is the slowest process to come up (its imports, the testbed): started first
-        await processes.start_router(on_up=world.spawn)
+        # The world is the slowest process to come up (its imports, the testbed). With a fork server
+        # it is forked first, once the server has loaded what it needs; without one it is spawned as
+        # soon as the router serves.
+        await processes.start_router(on_up=None if processes.forks else world.spawn)
+        if processes.world() is None:
+            world.spawn()
         observer.open(processes.router_socket, processes.credentials_for(ORCHESTRATOR), sw.lease_ms)
         processes.spawn_agents()
         t0 = time.monotonic()

@@ -1,4 +1,5 @@
 """A pre-loaded fork server for agent processes: pay an agent's imports once per swarm, not per drone.
+It forks the world service (`dorl world`) too, which needs the same imports.
 
 An agent process spends 0.5–2 s of CPU importing numpy, zenoh, structlog/rich, pydantic and the
 world model before it does anything; 16–64 of them share the machine's few cores at start-up.
@@ -49,6 +50,7 @@ import json
 import os
 import random
 import resource
+import runpy
 import select
 import signal
 import socket
@@ -61,6 +63,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 AGENT_MODULE = "dorl_runtime.agent"
+# Besides agents, the world service (`dorl world`): it needs what an agent has loaded (numpy,
+# Zenoh, pydantic, the world model) and imports its own service module in the child.
+FORKABLE_COMMANDS = ("world",)
 _MAX_PACKET = 1 << 20  # a spawn request is the argv and one environment: a few KB
 _PR_SET_PDEATHSIG = 1
 _PR_SET_NAME = 15
@@ -96,6 +101,15 @@ class SpawnRequest:
 def agent_argv_prefix() -> list[str]:
     """How a spawned agent is started; the rest of its argv is `dorl agent`'s options."""
     return [sys.executable, "-m", AGENT_MODULE]
+
+
+def forkable(argv: Sequence[str]) -> bool:
+    """Whether the fork server can run `argv`: an agent's command line, or `python -m
+    dorl_runtime CMD ...` for a CMD of FORKABLE_COMMANDS."""
+    argv = list(argv)
+    if argv[:3] == agent_argv_prefix():
+        return True
+    return argv[:3] == [sys.executable, "-m", "dorl_runtime"] and len(argv) > 3 and argv[3] in FORKABLE_COMMANDS
 
 
 def thread_count() -> int:
@@ -231,11 +245,11 @@ class ForkServer:
     def spawn_many(self, requests: Sequence["SpawnRequest"], timeout: float = 10.0) -> list[ForkedProcess | ForkServerError]:
         """Fork several agents: every request is sent before the first answer is awaited, so the
         round trips overlap (the server forks while the first children already run)."""
-        prefix = agent_argv_prefix()
         slots: list[tuple[int, threading.Event] | ForkServerError] = []
         for r in requests:
-            if list(r.argv[:len(prefix)]) != prefix:
-                slots.append(ForkServerError(f"the fork server runs agents only, not {list(r.argv[:3])}"))
+            if not forkable(r.argv):
+                slots.append(ForkServerError(f"the fork server runs agents and `dorl {'/'.join(FORKABLE_COMMANDS)}` "
+                                             f"only, not {list(r.argv[:4])}"))
                 continue
             if not self.usable:
                 slots.append(ForkServerError(self.error or "the fork server is not ready"))
@@ -415,15 +429,25 @@ def _in_child(req: dict, fds: list[int], server_pid: int, server_fds: list[int])
         os.environ.update(env)
         tempfile.tempdir = None  # the server's cached TMPDIR is not the agent's
         argv = list(req["argv"])
-        args = argv[len(agent_argv_prefix()):]
-        sys.argv = [os.path.join(os.path.dirname(sys.modules["dorl_runtime.agent.command_line"].__file__),
-                                 "__main__.py"), *args]
+        agent = argv[:3] == agent_argv_prefix()
+        args = argv[3:]
+        package = os.path.dirname(os.path.dirname(sys.modules["dorl_runtime.agent.command_line"].__file__))
+        sys.argv = [os.path.join(package, "agent" if agent else "", "__main__.py"), *args]
         _set_title(argv, req.get("name") or "agent")
         _reseed()
-        # loaded by _preload already; here, in the child, only to be named (swarm/ may not need agent/ at import)
-        from dorl_runtime.agent.command_line import main
+        if agent:
+            # loaded by _preload already; here, in the child, only to be named (swarm/ may not need agent/ at import)
+            from dorl_runtime.agent.command_line import main
 
-        rc = main(args)
+            rc = main(args)
+        elif args[:1] and args[0] in FORKABLE_COMMANDS:
+            # `python -m dorl_runtime world ...` as exec would run it, from sys.argv: the CLI and the
+            # service module are the child's own imports, on top of the server's (they would delay
+            # every agent's fork if the server loaded them); it leaves through SystemExit
+            runpy.run_module("dorl_runtime", run_name="__main__", alter_sys=True)
+            rc = 0
+        else:
+            raise ValueError(f"not a command the fork server runs: {argv[:4]}")
         rc = 0 if rc is None else int(rc)
     except SystemExit as exc:
         code = exc.code

@@ -241,7 +241,12 @@ class SwarmProcesses:
         argv = dorl_command("world", "--swarm", self.spec.swarm, "--connect", f"tcp/127.0.0.1:{self.port}",
                             "--lease-ms", str(self.spec.lease_ms), *args)
         return self.children.spawn("world", argv, env=self._auth_env(roles.WORLD),
-                                   netns=self.topology.router_ns if self.topology else None)
+                                   netns=self.topology.router_ns if self.topology else None, fork=True)
+
+    @property
+    def forks(self) -> bool:
+        """Whether a fork server was started (it may still fail: then children are spawned)."""
+        return self.children.forkserver is not None
 
     def world(self) -> Child | None:
         return self.children.get("world")

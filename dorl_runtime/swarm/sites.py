@@ -199,6 +199,11 @@ class TwoSites:
     def world(self) -> Child | None:
         return self.children.get("world")
 
+    @property
+    def forks(self) -> bool:
+        """The world of two sites is spawned beside router A as soon as the routers serve, not forked."""
+        return False
+
     def agent(self, drone: int) -> Child | None:
         return self.children.get(f"drone-{drone}")
 
