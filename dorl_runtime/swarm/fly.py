@@ -88,9 +88,8 @@ async def swarm_fly(spec: FlySpec) -> dict[str, Any]:
         # The world is the slowest process to come up (its imports, the testbed). With a fork server
         # it is forked first, once the server has loaded what it needs; without one it is spawned as
         # soon as the router serves.
-        await processes.start_router(on_up=None if processes.forks else world.spawn)
-        if processes.world() is None:
-            world.spawn()
+        await processes.start_router(on_up=world.spawn_if_not_forked)
+        world.spawn_if_absent()
         observer.open(processes.router_socket, processes.credentials_for(ORCHESTRATOR), sw.lease_ms)
         processes.spawn_agents()
         t0 = time.monotonic()

@@ -142,6 +142,16 @@ class WorldProcess:
         self.incarnation = max(time.time_ns() // 1000, self.incarnation + 1)
         self.processes.spawn_world([*self.args, "--state", self.state_path, "--incarnation", str(self.incarnation)])
 
+    def spawn_if_not_forked(self) -> None:
+        """The router serves: a spawned world starts now; a forked one waits for the fork server to
+        be ready (`spawn_if_absent` after `start_router`), rather than block the loop here."""
+        if not self.processes.forks:
+            self.spawn()
+
+    def spawn_if_absent(self) -> None:
+        if self.processes.world() is None:
+            self.spawn()
+
     async def restart(self) -> None:
         """Kill the running world (if it runs), start a new one, and once it serves ask for the
         episode in flight again; SwarmError if it does not come up in time."""

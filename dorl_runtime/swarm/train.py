@@ -469,14 +469,12 @@ async def swarm_train(spec: TrainSpec, processes: TrainingProcesses | None = Non
         tracker = LearningTracker(observer, keys)
         learner_proc = LearnerProcess(processes, tracker, spec)
         t0 = time.monotonic()
-        if not processes.forks:  # else forked below, once the fork server is ready (swarm/fly.py)
-            world.spawn()
+        world.spawn_if_not_forked()
         learner_proc.spawn()
 
     try:
         await processes.start_router(on_up=on_router_up)
-        if processes.world() is None:
-            world.spawn()
+        world.spawn_if_absent()
         faults = FlyFaultInjector(processes, plan, world, learner_proc) if plan is not None else None
         # the learner first: a learning drone fetches its weights as it starts
         await tracker.wait(lambda: tracker.learner is not None, "the learner did not come up", sw.ready_timeout_s,
